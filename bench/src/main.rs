@@ -1,0 +1,25 @@
+//! `grasp-bench`: measures the planner and prints the figures (a table, or one JSON object
+//! with `--json`). Every workload is generated from a seed, so runs are comparable.
+
+mod isf;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "grasp-bench", about = "Measure the grasp planner and print the figures")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Single ISF runs from perturbed starts on seeded synthetic objects, and KD-tree build time.
+    Isf(isf::Args),
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Isf(args) => isf::run(&args),
+    }
+}

@@ -1,0 +1,346 @@
+//! Point clouds: positions with optional unit normals, and the operations on them.
+//!
+//! Storage is `f32`; the solver converts to [`crate::math::Real`] where precision matters.
+
+use nalgebra::{Matrix3, Point3, SymmetricEigen, Vector3};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::kdtree::PointIndex;
+
+/// Errors raised by cloud construction and operations.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CloudError {
+    /// The cloud has no points.
+    #[error("the point cloud is empty")]
+    Empty,
+    /// A point has a NaN or infinite coordinate.
+    #[error("point {index} is not finite: ({x}, {y}, {z})")]
+    NonFinitePoint {
+        /// Index of the offending point.
+        index: usize,
+        /// Its coordinates as given.
+        x: f32,
+        /// Its coordinates as given.
+        y: f32,
+        /// Its coordinates as given.
+        z: f32,
+    },
+    /// A normal is not finite or not of unit length.
+    #[error("normal {index} is not a finite unit vector (length {length})")]
+    BadNormal {
+        /// Index of the offending normal.
+        index: usize,
+        /// Its length.
+        length: f32,
+    },
+    /// Normals and points disagree in count.
+    #[error("{normals} normals given for {points} points")]
+    NormalCountMismatch {
+        /// Number of points.
+        points: usize,
+        /// Number of normals.
+        normals: usize,
+    },
+    /// An operation needs normals and the cloud has none.
+    #[error("the point cloud has no normals; estimate them first")]
+    MissingNormals,
+    /// A parameter is outside its valid range.
+    #[error("invalid parameter {name} = {value}: {why}")]
+    InvalidParameter {
+        /// Parameter name, with its unit.
+        name: &'static str,
+        /// The value given.
+        value: f64,
+        /// What the range is.
+        why: &'static str,
+    },
+}
+
+/// An axis-aligned box, metres, in the cloud's frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Aabb {
+    /// Lower corner.
+    pub min: [f64; 3],
+    /// Upper corner.
+    pub max: [f64; 3],
+}
+
+impl Aabb {
+    /// Whether `p` lies inside (boundary included).
+    #[must_use]
+    pub fn contains(&self, p: &Point3<f32>) -> bool {
+        (0..3).all(|k| f64::from(p[k]) >= self.min[k] && f64::from(p[k]) <= self.max[k])
+    }
+
+    /// Whether the box has positive extent on every axis and finite corners.
+    #[must_use]
+    pub fn is_valid(&self) -> bool {
+        (0..3).all(|k| self.min[k].is_finite() && self.max[k].is_finite() && self.min[k] < self.max[k])
+    }
+}
+
+/// A point cloud in one frame, metres. Normals, when present, are unit length and one per point.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PointCloud {
+    points: Vec<Point3<f32>>,
+    normals: Option<Vec<Vector3<f32>>>,
+}
+
+/// Tolerance on the length of a stored unit normal.
+const UNIT_TOLERANCE: f32 = 1e-3;
+
+impl PointCloud {
+    /// A cloud of positions only. Every coordinate must be finite.
+    pub fn new(points: Vec<Point3<f32>>) -> Result<Self, CloudError> {
+        check_points(&points)?;
+        Ok(Self { points, normals: None })
+    }
+
+    /// A cloud with one unit normal per point.
+    pub fn with_normals(points: Vec<Point3<f32>>, normals: Vec<Vector3<f32>>) -> Result<Self, CloudError> {
+        check_points(&points)?;
+        if normals.len() != points.len() {
+            return Err(CloudError::NormalCountMismatch { points: points.len(), normals: normals.len() });
+        }
+        for (index, n) in normals.iter().enumerate() {
+            let length = n.norm();
+            if !length.is_finite() || (length - 1.0).abs() > UNIT_TOLERANCE {
+                return Err(CloudError::BadNormal { index, length });
+            }
+        }
+        Ok(Self { points, normals: Some(normals) })
+    }
+
+    /// Number of points.
+    #[must_use]
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether the cloud has no points.
+    #[must_use]
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// The positions.
+    #[must_use]
+    pub fn points(&self) -> &[Point3<f32>] {
+        &self.points
+    }
+
+    /// The normals, if the cloud has them.
+    #[must_use]
+    pub fn normals(&self) -> Option<&[Vector3<f32>]> {
+        self.normals.as_deref()
+    }
+
+    /// The points inside `region`, with their normals.
+    #[must_use]
+    pub fn crop(&self, region: &Aabb) -> Self {
+        let keep: Vec<usize> = (0..self.len()).filter(|&i| region.contains(&self.points[i])).collect();
+        self.select(&keep)
+    }
+
+    /// The points at `indices`, in that order, with their normals.
+    #[must_use]
+    pub fn select(&self, indices: &[usize]) -> Self {
+        Self {
+            points: indices.iter().map(|&i| self.points[i]).collect(),
+            normals: self.normals.as_ref().map(|n| indices.iter().map(|&i| n[i]).collect()),
+        }
+    }
+
+    /// Voxel-grid downsampling: one point per occupied voxel of edge `voxel_size_m`, the
+    /// centroid of the points in it (and their renormalised mean normal). The output order is
+    /// the voxels' lexicographic order, so the result is deterministic.
+    pub fn voxel_downsample(&self, voxel_size_m: f32) -> Result<Self, CloudError> {
+        if !(voxel_size_m.is_finite() && voxel_size_m > 0.0) {
+            return Err(CloudError::InvalidParameter {
+                name: "voxel_size_m",
+                value: f64::from(voxel_size_m),
+                why: "must be a positive number of metres",
+            });
+        }
+        let key = |p: &Point3<f32>| {
+            [
+                (p.x / voxel_size_m).floor() as i64,
+                (p.y / voxel_size_m).floor() as i64,
+                (p.z / voxel_size_m).floor() as i64,
+            ]
+        };
+        let mut order: Vec<([i64; 3], usize)> = self.points.iter().enumerate().map(|(i, p)| (key(p), i)).collect();
+        order.sort_unstable();
+        let mut points = Vec::new();
+        let mut normals = self.normals.as_ref().map(|_| Vec::new());
+        let mut start = 0;
+        while start < order.len() {
+            let mut end = start;
+            while end < order.len() && order[end].0 == order[start].0 {
+                end += 1;
+            }
+            let group = &order[start..end];
+            let mut sum = Vector3::<f64>::zeros();
+            for &(_, i) in group {
+                sum += self.points[i].coords.cast::<f64>();
+            }
+            points.push(Point3::from((sum / group.len() as f64).cast::<f32>()));
+            if let (Some(out), Some(src)) = (normals.as_mut(), self.normals.as_ref()) {
+                let mut n = Vector3::<f32>::zeros();
+                for &(_, i) in group {
+                    n += src[i];
+                }
+                // Opposite normals in one voxel (a thin wall) cancel; fall back to the first.
+                out.push(n.try_normalize(1e-6).unwrap_or(src[group[0].1]));
+            }
+            start = end;
+        }
+        Ok(Self { points, normals })
+    }
+
+    /// Estimates a unit normal per point: the least-variance direction (PCA) of its `k`
+    /// nearest neighbours, flipped to face `viewpoint` (a camera position, same frame).
+    pub fn estimate_normals(&mut self, k: usize, viewpoint: Point3<f32>) -> Result<(), CloudError> {
+        if self.is_empty() {
+            return Err(CloudError::Empty);
+        }
+        if k < 3 {
+            return Err(CloudError::InvalidParameter {
+                name: "k",
+                value: k as f64,
+                why: "PCA needs at least 3 neighbours",
+            });
+        }
+        let index = PointIndex::build(&self.points);
+        let k = k.min(self.len());
+        let normals = self
+            .points
+            .par_iter()
+            .map(|p| {
+                let neighbours = index.nearest_n(p, k);
+                let n = pca_normal(neighbours.iter().map(|&i| &self.points[i]));
+                let to_view = viewpoint - p;
+                if n.dot(&to_view) < 0.0 { -n } else { n }
+            })
+            .collect();
+        self.normals = Some(normals);
+        Ok(())
+    }
+
+    /// Drops every point with a non-finite coordinate (what a sensor reports for a missing
+    /// pixel), returning the cleaned cloud and how many points were dropped.
+    #[must_use]
+    pub fn finite_only(points: &[Point3<f32>]) -> (Vec<Point3<f32>>, usize) {
+        let kept: Vec<Point3<f32>> = points.iter().copied().filter(|p| p.iter().all(|c| c.is_finite())).collect();
+        let dropped = points.len() - kept.len();
+        (kept, dropped)
+    }
+
+    /// Appends another cloud. Both must have normals, or neither keeps them.
+    pub fn extend(&mut self, other: &Self) {
+        self.points.extend_from_slice(&other.points);
+        match (&mut self.normals, &other.normals) {
+            (Some(a), Some(b)) => a.extend_from_slice(b),
+            _ => self.normals = None,
+        }
+    }
+}
+
+fn check_points(points: &[Point3<f32>]) -> Result<(), CloudError> {
+    for (index, p) in points.iter().enumerate() {
+        if !p.iter().all(|c| c.is_finite()) {
+            return Err(CloudError::NonFinitePoint { index, x: p.x, y: p.y, z: p.z });
+        }
+    }
+    Ok(())
+}
+
+/// The eigenvector of the smallest eigenvalue of the neighbourhood covariance.
+fn pca_normal<'a>(neighbours: impl Iterator<Item = &'a Point3<f32>>) -> Vector3<f32> {
+    let pts: Vec<Vector3<f64>> = neighbours.map(|p| p.coords.cast::<f64>()).collect();
+    let mean = pts.iter().sum::<Vector3<f64>>() / pts.len() as f64;
+    let mut cov = Matrix3::<f64>::zeros();
+    for p in &pts {
+        let d = p - mean;
+        cov += d * d.transpose();
+    }
+    let eig = SymmetricEigen::new(cov);
+    let (imin, _) = eig
+        .eigenvalues
+        .iter()
+        .enumerate()
+        .fold((0, f64::INFINITY), |best, (i, &v)| if v < best.1 { (i, v) } else { best });
+    let n = eig.eigenvectors.column(imin).into_owned();
+    n.try_normalize(1e-12).unwrap_or_else(Vector3::z).cast::<f32>()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(n: usize, spacing: f32) -> Vec<Point3<f32>> {
+        let mut pts = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                pts.push(Point3::new(i as f32 * spacing, j as f32 * spacing, 0.0));
+            }
+        }
+        pts
+    }
+
+    #[test]
+    fn nan_point_is_named() {
+        let err = PointCloud::new(vec![Point3::origin(), Point3::new(0.0, f32::NAN, 1.0)]).unwrap_err();
+        assert!(matches!(err, CloudError::NonFinitePoint { index: 1, .. }), "{err}");
+    }
+
+    #[test]
+    fn normals_must_be_unit_and_counted() {
+        let pts = vec![Point3::origin(); 2];
+        assert!(matches!(
+            PointCloud::with_normals(pts.clone(), vec![Vector3::z()]),
+            Err(CloudError::NormalCountMismatch { points: 2, normals: 1 })
+        ));
+        assert!(matches!(
+            PointCloud::with_normals(pts, vec![Vector3::z(), Vector3::new(0.0, 0.0, 2.0)]),
+            Err(CloudError::BadNormal { index: 1, .. })
+        ));
+    }
+
+    #[test]
+    fn normals_of_a_plane_face_the_viewpoint() {
+        let mut cloud = PointCloud::new(grid(20, 0.002)).unwrap();
+        cloud.estimate_normals(10, Point3::new(0.0, 0.0, -1.0)).unwrap();
+        for n in cloud.normals().unwrap() {
+            assert!((n.z + 1.0).abs() < 1e-4, "{n:?}");
+        }
+    }
+
+    #[test]
+    fn voxel_downsample_keeps_one_point_per_voxel() {
+        let cloud = PointCloud::new(grid(20, 0.001)).unwrap();
+        let down = cloud.voxel_downsample(0.005).unwrap();
+        assert_eq!(down.len(), 16);
+        // Each 5x5 block's centroid is at 2 mm inside its voxel.
+        assert!((down.points()[0].x - 0.002).abs() < 1e-6);
+        assert!(cloud.voxel_downsample(0.0).is_err());
+        assert!(cloud.voxel_downsample(f32::NAN).is_err());
+    }
+
+    #[test]
+    fn crop_keeps_inside_points_only() {
+        let cloud = PointCloud::new(grid(10, 0.01)).unwrap();
+        let region = Aabb { min: [0.015, -1.0, -1.0], max: [0.035, 1.0, 1.0] };
+        let cropped = cloud.crop(&region);
+        assert_eq!(cropped.len(), 20);
+        assert!(cropped.points().iter().all(|p| region.contains(p)));
+    }
+
+    #[test]
+    fn finite_only_drops_missing_pixels() {
+        let (kept, dropped) =
+            PointCloud::finite_only(&[Point3::origin(), Point3::new(f32::NAN, 0.0, 0.0), Point3::new(0.0, f32::INFINITY, 0.0)]);
+        assert_eq!((kept.len(), dropped), (1, 2));
+    }
+}

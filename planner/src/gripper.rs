@@ -1,0 +1,631 @@
+//! The gripper model: data, not code.
+//!
+//! A gripper is a palm and two or more fingers. Each finger carries a *contact surface*
+//! (points with outward unit normals, in the tool frame, given directly or sampled from a
+//! triangle mesh), collision bodies, and its coupling to the single jaw joint.
+//!
+//! **Tool frame.** The origin is the tool centre point (TCP): midway between the fingers'
+//! contact surfaces with the jaw at the reference width `d0_m`. `+z` is the approach axis
+//! (the direction the tool moves to reach the part, from the palm toward the fingertips);
+//! `+x` is the jaw opening axis; `y = z × x`. Contact surfaces and collision bodies are given
+//! with the jaw at `d0_m`.
+//!
+//! **Jaw.** The width is `d = d0 + δd`, limited to `[d_min_m, d_max_m]`. Finger `j` moves by
+//! `coupling_j · δd` along its axis (the jaw axis unless it names its own): a parallel jaw has
+//! couplings `−½` and `+½`, so the fingers move apart by `δd` in all.
+//!
+//! The serialised form is [`GripperSpec`] (TOML); [`Gripper`] is the validated form every
+//! algorithm takes, so an invalid gripper never reaches one.
+
+use serde::{Deserialize, Serialize};
+
+use crate::cloud::PointCloud;
+use crate::kdtree::PointIndex;
+use crate::math::{Point3, Real, Vector3};
+
+/// Deepest pyramid a gripper precomputes (ISF's `L` may not exceed it).
+pub const MAX_PYRAMID_LEVELS: usize = 8;
+/// Most contact-surface points a gripper may carry in all (bounds every ISF run's cost).
+pub const MAX_SURFACE_POINTS: usize = 20_000;
+/// Tolerance on the length of a unit axis or normal given in a spec.
+const UNIT_TOLERANCE: Real = 1e-3;
+
+/// Why a gripper spec was rejected. Every variant names the field at fault.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum GripperError {
+    /// The TOML text does not parse or does not match the schema.
+    #[error("gripper file does not parse: {0}")]
+    Parse(String),
+    /// A field is empty that must not be.
+    #[error("{field} must not be empty")]
+    Empty {
+        /// Path of the field.
+        field: String,
+    },
+    /// A number is NaN or infinite.
+    #[error("{field} is not a finite number")]
+    NonFinite {
+        /// Path of the field.
+        field: String,
+    },
+    /// The width limits contradict each other or the reference width.
+    #[error("width limits contradict: need 0 <= d_min_m ({d_min_m}) <= d0_m ({d0_m}) <= d_max_m ({d_max_m})")]
+    WidthLimits {
+        /// Smallest width, metres.
+        d_min_m: Real,
+        /// Reference width, metres.
+        d0_m: Real,
+        /// Largest width, metres.
+        d_max_m: Real,
+    },
+    /// An axis or normal is not of unit length.
+    #[error("{field} must be a unit vector (its length is {length})")]
+    NotUnit {
+        /// Path of the field.
+        field: String,
+        /// Its length.
+        length: Real,
+    },
+    /// The approach and jaw axes are not perpendicular.
+    #[error("approach_axis and jaw_axis must be perpendicular (their dot product is {dot})")]
+    AxesNotPerpendicular {
+        /// `approach · jaw`.
+        dot: Real,
+    },
+    /// A finger's coupling is zero: it would not move with the jaw.
+    #[error("fingers[{finger}].coupling must be non-zero (got {value})")]
+    ZeroCoupling {
+        /// Finger index.
+        finger: usize,
+        /// The coupling given.
+        value: Real,
+    },
+    /// No pair of fingers closes toward each other.
+    #[error("the fingers must include at least one with negative and one with positive coupling, so that the jaw closes on something")]
+    NoOpposingFingers,
+    /// Points and normals disagree in count.
+    #[error("fingers[{finger}].surface has {points} points but {normals} normals")]
+    NormalCount {
+        /// Finger index.
+        finger: usize,
+        /// Number of points.
+        points: usize,
+        /// Number of normals.
+        normals: usize,
+    },
+    /// A contact normal points into its own finger (away from the jaw centre).
+    #[error(
+        "fingers[{finger}].surface normal {index} points into the finger: contact normals must face the closing direction"
+    )]
+    NormalIntoFinger {
+        /// Finger index.
+        finger: usize,
+        /// Normal index.
+        index: usize,
+    },
+    /// Both explicit points and a mesh were given, or neither.
+    #[error("fingers[{finger}].surface must give either points_m/normals or mesh, not both or neither")]
+    SurfaceSource {
+        /// Finger index.
+        finger: usize,
+    },
+    /// A mesh is malformed.
+    #[error("fingers[{finger}].surface.mesh: {why}")]
+    BadMesh {
+        /// Finger index.
+        finger: usize,
+        /// What is wrong.
+        why: String,
+    },
+    /// A collision body is degenerate.
+    #[error("{field}: {why}")]
+    BadBody {
+        /// Path of the field.
+        field: String,
+        /// What is wrong.
+        why: String,
+    },
+    /// The surfaces hold more points than an ISF run may carry.
+    #[error("the contact surfaces hold {points} points; at most {max} are allowed")]
+    TooManyPoints {
+        /// Points in all.
+        points: usize,
+        /// The limit.
+        max: usize,
+    },
+}
+
+/// A gripper as written in a TOML file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GripperSpec {
+    /// Catalogue name.
+    pub name: String,
+    /// Free text for people.
+    #[serde(default)]
+    pub description: String,
+    /// Smallest jaw width, metres.
+    pub d_min_m: Real,
+    /// Largest jaw width, metres.
+    pub d_max_m: Real,
+    /// Reference width at which the surfaces and bodies are given, metres.
+    pub d0_m: Real,
+    /// Jaw opening axis, tool frame (unit; conventionally `[1, 0, 0]`).
+    pub jaw_axis: [Real; 3],
+    /// Approach axis, tool frame (unit; conventionally `[0, 0, 1]`).
+    pub approach_axis: [Real; 3],
+    /// Collision bodies of the palm (they do not move with the jaw).
+    #[serde(default)]
+    pub palm: Vec<BodySpec>,
+    /// The fingers.
+    pub fingers: Vec<FingerSpec>,
+}
+
+/// One finger.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FingerSpec {
+    /// Name for messages.
+    pub name: String,
+    /// Displacement of this finger per metre of jaw-width change, along `axis`.
+    pub coupling: Real,
+    /// The finger's own motion axis, tool frame; the jaw axis when absent.
+    #[serde(default)]
+    pub axis: Option<[Real; 3]>,
+    /// The contact surface.
+    pub surface: SurfaceSpec,
+    /// Collision bodies that move with the finger.
+    #[serde(default)]
+    pub collision: Vec<BodySpec>,
+}
+
+/// A contact surface: explicit points and outward normals, or a mesh to sample.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SurfaceSpec {
+    /// Points, tool frame, metres.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub points_m: Vec<[Real; 3]>,
+    /// Outward unit normals, one per point.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub normals: Vec<[Real; 3]>,
+    /// A triangle mesh whose faces are sampled instead.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mesh: Option<MeshSpec>,
+}
+
+/// A triangle mesh of a contact surface. Triangles wind counter-clockwise seen from outside
+/// the finger, so `(b − a) × (c − a)` is the outward normal.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeshSpec {
+    /// Vertices, tool frame, metres.
+    pub vertices_m: Vec<[Real; 3]>,
+    /// Vertex indices, three per triangle.
+    pub triangles: Vec<[usize; 3]>,
+    /// Target spacing of the sampled points, metres.
+    pub spacing_m: Real,
+}
+
+/// A collision body, tool frame, metres.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum BodySpec {
+    /// An axis-aligned box (in the tool frame).
+    Box {
+        /// Centre.
+        center_m: [Real; 3],
+        /// Half the edge lengths.
+        half_extents_m: [Real; 3],
+    },
+    /// The convex hull of points.
+    Hull {
+        /// The points (at least four, not coplanar).
+        points_m: Vec<[Real; 3]>,
+    },
+}
+
+/// A validated collision body, tool frame at the reference width.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Body {
+    /// Axis-aligned box.
+    Box {
+        /// Centre.
+        center: Point3,
+        /// Half extents.
+        half_extents: Vector3,
+    },
+    /// Convex hull of points.
+    Hull {
+        /// The points.
+        points: Vec<Point3>,
+    },
+}
+
+/// One point of a contact surface, flattened over all fingers for the solver.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfacePoint {
+    /// Position at the reference width, tool frame.
+    pub p: Point3,
+    /// Outward unit normal, tool frame.
+    pub n: Vector3,
+    /// Index of its finger.
+    pub finger: usize,
+    /// Motion per metre of jaw-width change (`coupling · axis`), tool frame.
+    pub motion: Vector3,
+}
+
+/// A validated finger.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Finger {
+    /// Name.
+    pub name: String,
+    /// Motion per metre of jaw-width change (`coupling · axis`), tool frame.
+    pub motion: Vector3,
+    /// Collision bodies at the reference width.
+    pub bodies: Vec<Body>,
+    /// Number of contact-surface points.
+    pub surface_points: usize,
+}
+
+/// A validated gripper: the only form the algorithms accept.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gripper {
+    spec: GripperSpec,
+    d_min: Real,
+    d_max: Real,
+    d0: Real,
+    approach: Vector3,
+    jaw: Vector3,
+    fingers: Vec<Finger>,
+    palm: Vec<Body>,
+    surface: Vec<SurfacePoint>,
+    /// `pyramid[l]`: indices into `surface` of the level-`l` sample (level 0 = all).
+    pyramid: Vec<Vec<u32>>,
+}
+
+impl Gripper {
+    /// Parses and validates a TOML gripper file.
+    pub fn from_toml(text: &str) -> Result<Self, GripperError> {
+        let spec: GripperSpec = toml::from_str(text).map_err(|e| GripperError::Parse(e.to_string()))?;
+        Self::new(spec)
+    }
+
+    /// Validates a spec.
+    pub fn new(spec: GripperSpec) -> Result<Self, GripperError> {
+        if spec.name.trim().is_empty() {
+            return Err(GripperError::Empty { field: "name".into() });
+        }
+        for (field, v) in [("d_min_m", spec.d_min_m), ("d_max_m", spec.d_max_m), ("d0_m", spec.d0_m)] {
+            finite(field, v)?;
+        }
+        if !(0.0 <= spec.d_min_m && spec.d_min_m <= spec.d0_m && spec.d0_m <= spec.d_max_m) {
+            return Err(GripperError::WidthLimits { d_min_m: spec.d_min_m, d0_m: spec.d0_m, d_max_m: spec.d_max_m });
+        }
+        let jaw = unit("jaw_axis", spec.jaw_axis)?;
+        let approach = unit("approach_axis", spec.approach_axis)?;
+        let dot = jaw.dot(&approach);
+        if dot.abs() > UNIT_TOLERANCE {
+            return Err(GripperError::AxesNotPerpendicular { dot });
+        }
+        if spec.fingers.len() < 2 {
+            return Err(GripperError::Empty { field: "fingers (at least two)".into() });
+        }
+        let palm = spec
+            .palm
+            .iter()
+            .enumerate()
+            .map(|(i, b)| body(&format!("palm[{i}]"), b))
+            .collect::<Result<Vec<_>, _>>()?;
+        let mut fingers = Vec::new();
+        let mut surface = Vec::new();
+        for (j, f) in spec.fingers.iter().enumerate() {
+            finite(&format!("fingers[{j}].coupling"), f.coupling)?;
+            if f.coupling == 0.0 {
+                return Err(GripperError::ZeroCoupling { finger: j, value: f.coupling });
+            }
+            let axis = match f.axis {
+                Some(a) => unit(&format!("fingers[{j}].axis"), a)?,
+                None => jaw,
+            };
+            let motion = axis * f.coupling;
+            let (points, normals) = finger_surface(j, &f.surface)?;
+            // Opening moves the finger along sign(coupling)·axis, so its contact normals must
+            // face the other way: toward the part between the fingers.
+            let opening = axis * f.coupling.signum();
+            if let Some(index) = normals.iter().position(|n| n.dot(&opening) >= 0.0) {
+                return Err(GripperError::NormalIntoFinger { finger: j, index });
+            }
+            let bodies = f
+                .collision
+                .iter()
+                .enumerate()
+                .map(|(i, b)| body(&format!("fingers[{j}].collision[{i}]"), b))
+                .collect::<Result<Vec<_>, _>>()?;
+            fingers.push(Finger { name: f.name.clone(), motion, bodies, surface_points: points.len() });
+            surface.extend(points.into_iter().zip(normals).map(|(p, n)| SurfacePoint { p, n, finger: j, motion }));
+        }
+        if !(fingers.iter().any(|f| f.motion.dot(&jaw) < 0.0) && fingers.iter().any(|f| f.motion.dot(&jaw) > 0.0)) {
+            return Err(GripperError::NoOpposingFingers);
+        }
+        if surface.len() > MAX_SURFACE_POINTS {
+            return Err(GripperError::TooManyPoints { points: surface.len(), max: MAX_SURFACE_POINTS });
+        }
+        let pyramid = build_pyramid(&surface, fingers.len());
+        Ok(Self { d_min: spec.d_min_m, d_max: spec.d_max_m, d0: spec.d0_m, approach, jaw, fingers, palm, surface, pyramid, spec })
+    }
+
+    /// The spec it was validated from (for echoing and serialising).
+    #[must_use]
+    pub fn spec(&self) -> &GripperSpec {
+        &self.spec
+    }
+    /// Catalogue name.
+    #[must_use]
+    pub fn name(&self) -> &str {
+        &self.spec.name
+    }
+    /// Smallest jaw width, metres.
+    #[must_use]
+    pub fn d_min_m(&self) -> Real {
+        self.d_min
+    }
+    /// Largest jaw width, metres.
+    #[must_use]
+    pub fn d_max_m(&self) -> Real {
+        self.d_max
+    }
+    /// Reference width, metres.
+    #[must_use]
+    pub fn d0_m(&self) -> Real {
+        self.d0
+    }
+    /// Approach axis, tool frame (unit).
+    #[must_use]
+    pub fn approach_axis(&self) -> Vector3 {
+        self.approach
+    }
+    /// Jaw opening axis, tool frame (unit).
+    #[must_use]
+    pub fn jaw_axis(&self) -> Vector3 {
+        self.jaw
+    }
+    /// The fingers.
+    #[must_use]
+    pub fn fingers(&self) -> &[Finger] {
+        &self.fingers
+    }
+    /// Palm collision bodies, tool frame.
+    #[must_use]
+    pub fn palm(&self) -> &[Body] {
+        &self.palm
+    }
+    /// All contact-surface points, flattened.
+    #[must_use]
+    pub fn surface(&self) -> &[SurfacePoint] {
+        &self.surface
+    }
+    /// Indices into [`Self::surface`] of the pyramid level `level` (0 = every point; level `l`
+    /// keeps about `1 / 2^l` of each finger's points).
+    #[must_use]
+    pub fn pyramid_level(&self, level: usize) -> &[u32] {
+        &self.pyramid[level.min(MAX_PYRAMID_LEVELS - 1)]
+    }
+
+    /// The contact surface at width `width_m` as a cloud in the tool frame (for display).
+    #[must_use]
+    pub fn surface_cloud(&self, width_m: Real) -> PointCloud {
+        let delta = width_m - self.d0;
+        let points = self.surface.iter().map(|s| (s.p + s.motion * delta).cast::<f32>()).collect();
+        let normals = self.surface.iter().map(|s| s.n.cast::<f32>()).collect();
+        PointCloud::with_normals(points, normals).unwrap_or_default()
+    }
+
+    /// Serialises the spec back to TOML.
+    pub fn to_toml(&self) -> Result<String, GripperError> {
+        toml::to_string(&self.spec).map_err(|e| GripperError::Parse(e.to_string()))
+    }
+}
+
+fn finite(field: &str, v: Real) -> Result<(), GripperError> {
+    if v.is_finite() { Ok(()) } else { Err(GripperError::NonFinite { field: field.to_owned() }) }
+}
+
+fn vec3(field: &str, v: [Real; 3]) -> Result<Vector3, GripperError> {
+    if v.iter().all(|c| c.is_finite()) {
+        Ok(Vector3::from(v))
+    } else {
+        Err(GripperError::NonFinite { field: field.to_owned() })
+    }
+}
+
+fn unit(field: &str, v: [Real; 3]) -> Result<Vector3, GripperError> {
+    let v = vec3(field, v)?;
+    let length = v.norm();
+    if (length - 1.0).abs() > UNIT_TOLERANCE {
+        return Err(GripperError::NotUnit { field: field.to_owned(), length });
+    }
+    Ok(v / length)
+}
+
+fn body(field: &str, spec: &BodySpec) -> Result<Body, GripperError> {
+    match spec {
+        BodySpec::Box { center_m, half_extents_m } => {
+            let center = Point3::from(vec3(&format!("{field}.center_m"), *center_m)?);
+            let half_extents = vec3(&format!("{field}.half_extents_m"), *half_extents_m)?;
+            if half_extents.iter().any(|&h| h <= 0.0) {
+                return Err(GripperError::BadBody { field: field.to_owned(), why: "half_extents_m must all be positive".into() });
+            }
+            Ok(Body::Box { center, half_extents })
+        }
+        BodySpec::Hull { points_m } => {
+            let points = points_m
+                .iter()
+                .enumerate()
+                .map(|(i, p)| vec3(&format!("{field}.points_m[{i}]"), *p).map(Point3::from))
+                .collect::<Result<Vec<_>, _>>()?;
+            if !spans_volume(&points) {
+                return Err(GripperError::BadBody {
+                    field: field.to_owned(),
+                    why: "a hull needs at least four points that are not coplanar".into(),
+                });
+            }
+            Ok(Body::Hull { points })
+        }
+    }
+}
+
+/// Whether some four of the points enclose a positive volume.
+fn spans_volume(points: &[Point3]) -> bool {
+    let Some(a) = points.first() else { return false };
+    let Some(b) = points.iter().max_by(|p, q| (*p - a).norm_squared().total_cmp(&(*q - a).norm_squared())) else {
+        return false;
+    };
+    let ab = b - a;
+    let Some(c) = points.iter().max_by(|p, q| ab.cross(&(*p - a)).norm().total_cmp(&ab.cross(&(*q - a)).norm())) else {
+        return false;
+    };
+    let normal = ab.cross(&(c - a));
+    let scale = ab.norm().powi(3).max(Real::MIN_POSITIVE);
+    points.iter().any(|p| (normal.dot(&(p - a))).abs() / scale > 1e-9)
+}
+
+fn finger_surface(j: usize, s: &SurfaceSpec) -> Result<(Vec<Point3>, Vec<Vector3>), GripperError> {
+    let explicit = !s.points_m.is_empty() || !s.normals.is_empty();
+    match (&s.mesh, explicit) {
+        (Some(mesh), false) => sample_mesh(j, mesh),
+        (None, true) => {
+            if s.points_m.len() != s.normals.len() {
+                return Err(GripperError::NormalCount { finger: j, points: s.points_m.len(), normals: s.normals.len() });
+            }
+            let points = s
+                .points_m
+                .iter()
+                .enumerate()
+                .map(|(i, p)| vec3(&format!("fingers[{j}].surface.points_m[{i}]"), *p).map(Point3::from))
+                .collect::<Result<Vec<_>, _>>()?;
+            let normals = s
+                .normals
+                .iter()
+                .enumerate()
+                .map(|(i, n)| unit(&format!("fingers[{j}].surface.normals[{i}]"), *n))
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok((points, normals))
+        }
+        (None, false) => Err(GripperError::Empty { field: format!("fingers[{j}].surface") }),
+        (Some(_), true) => Err(GripperError::SurfaceSource { finger: j }),
+    }
+}
+
+/// Samples each triangle on a barycentric grid fine enough for `spacing_m`.
+fn sample_mesh(j: usize, mesh: &MeshSpec) -> Result<(Vec<Point3>, Vec<Vector3>), GripperError> {
+    let bad = |why: String| GripperError::BadMesh { finger: j, why };
+    if !(mesh.spacing_m.is_finite() && mesh.spacing_m > 0.0) {
+        return Err(bad(format!("spacing_m must be a positive number of metres (got {})", mesh.spacing_m)));
+    }
+    if mesh.triangles.is_empty() {
+        return Err(bad("triangles must not be empty".into()));
+    }
+    let vertices = mesh
+        .vertices_m
+        .iter()
+        .enumerate()
+        .map(|(i, v)| vec3(&format!("fingers[{j}].surface.mesh.vertices_m[{i}]"), *v).map(Point3::from))
+        .collect::<Result<Vec<_>, _>>()?;
+    let (mut points, mut normals) = (Vec::new(), Vec::new());
+    for (t, tri) in mesh.triangles.iter().enumerate() {
+        let corner = |k: usize| {
+            vertices.get(tri[k]).copied().ok_or_else(|| {
+                bad(format!("triangle {t} names vertex {} but there are {} vertices", tri[k], vertices.len()))
+            })
+        };
+        let (a, b, c) = (corner(0)?, corner(1)?, corner(2)?);
+        let Some(n) = (b - a).cross(&(c - a)).try_normalize(1e-15) else {
+            return Err(bad(format!("triangle {t} has zero area")));
+        };
+        let longest = (b - a).norm().max((c - b).norm()).max((a - c).norm());
+        let steps = ((longest / mesh.spacing_m).ceil() as usize).max(1);
+        if points.len() + steps * steps > MAX_SURFACE_POINTS {
+            return Err(GripperError::TooManyPoints { points: points.len() + steps * steps, max: MAX_SURFACE_POINTS });
+        }
+        // Cell centres of a barycentric grid with `steps` divisions per edge.
+        for u in 0..steps {
+            for v in 0..steps - u {
+                let (fu, fv) = ((u as Real + 1.0 / 3.0) / steps as Real, (v as Real + 1.0 / 3.0) / steps as Real);
+                points.push(a + (b - a) * fu + (c - a) * fv);
+                normals.push(n);
+            }
+        }
+    }
+    Ok((points, normals))
+}
+
+/// Per finger, level `l` keeps about `n / 2^l` points (at least [`MIN_LEVEL_POINTS`]): one per
+/// voxel, the voxel edge found by bisection, the point nearest each voxel's centre kept.
+fn build_pyramid(surface: &[SurfacePoint], fingers: usize) -> Vec<Vec<u32>> {
+    let all: Vec<u32> = (0..surface.len() as u32).collect();
+    let mut levels = vec![all];
+    let members: Vec<Vec<u32>> =
+        (0..fingers).map(|j| (0..surface.len() as u32).filter(|&i| surface[i as usize].finger == j).collect()).collect();
+    let spacing: Vec<Real> = members
+        .iter()
+        .map(|m| mean_spacing(&m.iter().map(|&i| surface[i as usize].p).collect::<Vec<_>>()))
+        .collect();
+    for l in 1..MAX_PYRAMID_LEVELS {
+        let mut keep = Vec::new();
+        for (m, &s) in members.iter().zip(&spacing) {
+            let target = (m.len() >> l).max(MIN_LEVEL_POINTS).min(m.len());
+            let (mut lo, mut hi) = (s * 0.5, s * Real::from(1u32 << l) * 4.0);
+            let mut best = voxel_sample(surface, m, hi);
+            for _ in 0..16 {
+                let mid = 0.5 * (lo + hi);
+                let sample = voxel_sample(surface, m, mid);
+                if sample.len() <= target {
+                    hi = mid;
+                    best = sample;
+                } else {
+                    lo = mid;
+                }
+            }
+            keep.extend(best);
+        }
+        keep.sort_unstable();
+        levels.push(keep);
+    }
+    levels
+}
+
+/// Fewest points a finger keeps on any pyramid level.
+const MIN_LEVEL_POINTS: usize = 8;
+
+fn voxel_sample(surface: &[SurfacePoint], members: &[u32], edge: Real) -> Vec<u32> {
+    let mut cells: Vec<([i64; 3], Real, u32)> = members
+        .iter()
+        .map(|&i| {
+            let p = surface[i as usize].p;
+            let key = [(p.x / edge).floor() as i64, (p.y / edge).floor() as i64, (p.z / edge).floor() as i64];
+            let centre = Vector3::new(key[0] as Real + 0.5, key[1] as Real + 0.5, key[2] as Real + 0.5) * edge;
+            (key, (p.coords - centre).norm_squared(), i)
+        })
+        .collect();
+    cells.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    cells.dedup_by(|a, b| a.0 == b.0);
+    cells.into_iter().map(|c| c.2).collect()
+}
+
+/// Mean distance from each point to its nearest other point.
+fn mean_spacing(points: &[Point3]) -> Real {
+    if points.len() < 2 {
+        return 1e-3;
+    }
+    let stored: Vec<nalgebra::Point3<f32>> = points.iter().map(|p| p.cast::<f32>()).collect();
+    let index = PointIndex::build(&stored);
+    let total: Real = stored
+        .iter()
+        .map(|p| {
+            let near = index.nearest_n(p, 2);
+            near.get(1).map_or(0.0, |&k| Real::from((stored[k] - p).norm()))
+        })
+        .sum();
+    (total / points.len() as Real).max(1e-6)
+}

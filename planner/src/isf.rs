@@ -1,0 +1,627 @@
+//! Iterative surface fitting (ISF): Algorithm 1 of Fan et al., with the details of
+//! `isf.md` (correspondence filters, IPFO).
+//!
+//! One run fits the gripper's fingertip surfaces `∂F` to the object surface `∂O` by moving
+//! the gripper pose `(R, t)` and the jaw displacement `δd`, from a given start. The state is
+//! `(scene_from_tool, width)`; transforming `∂F` and `S^f` (Alg. 1 lines 11–12) is implicit in
+//! updating it, since every finger point is `p' = R·(p + δd·m) + t` (`m` its jaw motion).
+//!
+//! Fitting error (per pair, the paper's quality metric):
+//! `E = mean_i [ ((p'_i − q_i)·n_q,i)² + α²·(n'_i·n_q,i + 1)² ]`.
+
+use nalgebra::{Matrix6, Vector6};
+
+use crate::cloud::{CloudError, PointCloud};
+use crate::gripper::{Gripper, MAX_PYRAMID_LEVELS, SurfacePoint};
+use crate::kdtree::PointIndex;
+use crate::math::{Point3, Pose, Real, Rotation, Vector3, to_real, to_real_vec};
+
+/// The object surface `∂O`: a cloud with normals and its KD-tree, built once per scene and
+/// shared by every ISF run on it.
+#[derive(Debug)]
+pub struct ObjectSurface {
+    cloud: PointCloud,
+    index: PointIndex,
+}
+
+impl ObjectSurface {
+    /// Indexes a cloud. It must be non-empty and carry normals.
+    pub fn new(cloud: PointCloud) -> Result<Self, CloudError> {
+        if cloud.is_empty() {
+            return Err(CloudError::Empty);
+        }
+        if cloud.normals().is_none() {
+            return Err(CloudError::MissingNormals);
+        }
+        let index = PointIndex::build(cloud.points());
+        Ok(Self { cloud, index })
+    }
+
+    /// The cloud.
+    #[must_use]
+    pub fn cloud(&self) -> &PointCloud {
+        &self.cloud
+    }
+
+    /// The KD-tree over the cloud's points.
+    #[must_use]
+    pub fn index(&self) -> &PointIndex {
+        &self.index
+    }
+
+    fn normal(&self, i: usize) -> Vector3 {
+        // `new` guarantees normals are present.
+        self.cloud.normals().map_or_else(Vector3::z, |n| to_real_vec(&n[i]))
+    }
+}
+
+/// ISF settings. The defaults are the paper's (`L` = 4, `I0` = 200, `ε0` = 0.008) and ours.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IsfParams {
+    /// Pyramid levels `L`.
+    pub levels: usize,
+    /// Iteration cap `I0` at the finest level; level `l` gets `I0 / 2^l`.
+    pub max_iterations: usize,
+    /// Convergence band `ε0`; level `l` uses `2^l·ε0` on the ratio `η`.
+    pub epsilon: Real,
+    /// Weight `α` of the normal terms, metres per unit of normal misalignment.
+    pub normal_weight_m: Real,
+    /// Normal filter: a pair survives when the angle between the finger normal and the object
+    /// normal is at least this (they must face each other), radians.
+    pub min_normal_angle_rad: Real,
+    /// Antipodal check: the opposing fingers' matched patches must have mean object normals at
+    /// least this far apart, radians.
+    pub min_antipodal_angle_rad: Real,
+    /// Distance gate at the finest level, metres; level `l` uses `2^l` times this.
+    pub distance_gate_m: Real,
+    /// A finger with fewer surviving pairs than this fails the run.
+    pub min_pairs_per_finger: usize,
+    /// Cap on palm–finger alternations inside one IPFO call.
+    pub ipfo_iterations: usize,
+    /// A level also ends when the RMS step of the finger points falls below this, metres.
+    pub min_step_m: Real,
+    /// Optional pull of the tool's approach axis toward a direction (scene frame).
+    pub approach_prior: Option<ApproachPrior>,
+}
+
+/// A soft constraint that pulls the approach axis toward a preferred direction.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ApproachPrior {
+    /// Preferred approach direction, scene frame (unit), e.g. straight down into a bin.
+    pub direction: Vector3,
+    /// Weight of the three rows, metres per unit of axis error.
+    pub weight_m: Real,
+}
+
+impl Default for IsfParams {
+    fn default() -> Self {
+        Self {
+            levels: 4,
+            max_iterations: 200,
+            epsilon: 0.008,
+            normal_weight_m: 0.1,
+            min_normal_angle_rad: 135f64.to_radians(),
+            min_antipodal_angle_rad: 135f64.to_radians(),
+            distance_gate_m: 0.004,
+            min_pairs_per_finger: 4,
+            ipfo_iterations: 8,
+            min_step_m: 1e-6,
+            approach_prior: None,
+        }
+    }
+}
+
+/// Where a run starts.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IsfStart {
+    /// Initial pose `(R_c, t_c)`.
+    pub scene_from_tool: Pose,
+    /// Initial jaw width, metres (`d0` of Alg. 1).
+    pub width_m: Real,
+}
+
+/// Why a run stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StopReason {
+    /// The finest level converged (`η` inside its band, or the step became negligible).
+    Converged,
+    /// The finest level ran out of iterations; the pose is usable but may not be optimal.
+    IterationCap,
+    /// A finger kept fewer pairs than the minimum: the fingers are not on the surface.
+    TooFewCorrespondences {
+        /// Pyramid level where it happened.
+        level: usize,
+        /// The finger.
+        finger: usize,
+        /// Pairs it kept.
+        pairs: usize,
+    },
+    /// The fitted contact patches do not face each other.
+    NotAntipodal,
+    /// The solve produced a non-finite value (degenerate geometry).
+    NumericalFailure,
+}
+
+impl StopReason {
+    /// Whether the result is a grasp candidate.
+    #[must_use]
+    pub fn is_usable(self) -> bool {
+        matches!(self, Self::Converged | Self::IterationCap)
+    }
+}
+
+/// The outcome of one ISF run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct IsfResult {
+    /// Fitted pose `(R*, t*)`.
+    pub scene_from_tool: Pose,
+    /// Fitted jaw width, metres, always inside the gripper's limits.
+    pub width_m: Real,
+    /// Whether the width ended on a limit (the part may be too wide or too narrow).
+    pub width_at_limit: bool,
+    /// The width at which the fitted fingers just touch the part: the least-squares fit lets
+    /// curved fingertips sink into a part that does not match them (a ball in a groove), so
+    /// this moves the jaw until 90 % of the pairs no longer penetrate. Within the limits.
+    pub contact_width_m: Real,
+    /// Fitting error `E` at the result, per pair (m²-equivalent).
+    pub fitting_error: Real,
+    /// RMS point-to-plane distance of the pairs at the result, metres.
+    pub rms_distance_m: Real,
+    /// Per finger, the fraction of its finest-level points with a surviving pair.
+    pub coverage: Vec<Real>,
+    /// Mean object normal of each finger's patch at the result (zero where it has none).
+    pub patch_normals: Vec<Vector3>,
+    /// Pairs that survived the filters at the result.
+    pub inlier_pairs: usize,
+    /// Whether the opposing patches face each other at the result.
+    pub antipodal: bool,
+    /// Iterations per pyramid level, index = level (0 = finest).
+    pub iterations_per_level: Vec<usize>,
+    /// Why it stopped.
+    pub stop: StopReason,
+}
+
+/// Invalid settings or start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IsfError {
+    /// A setting is outside its range.
+    #[error("ISF parameter {name} = {value} is invalid: {why}")]
+    InvalidParameter {
+        /// Parameter name.
+        name: &'static str,
+        /// Value given.
+        value: Real,
+        /// The valid range.
+        why: &'static str,
+    },
+    /// The start pose or width is not finite.
+    #[error("the ISF start pose or width is not finite")]
+    NonFiniteStart,
+}
+
+/// A correspondence `(finger point, object point)` with its geometry in the scene frame.
+#[derive(Debug, Clone, Copy)]
+struct Pair {
+    /// Index into the gripper's flattened surface.
+    surface: u32,
+    /// Index into the object cloud.
+    object: u32,
+    /// Squared distance, m².
+    dist2: f32,
+    q: Point3,
+    nq: Vector3,
+}
+
+/// Reusable buffers of one run, so the iterations allocate nothing.
+#[derive(Default)]
+struct Work {
+    pairs: Vec<Pair>,
+    per_finger: Vec<usize>,
+}
+
+/// Runs ISF from `start`. Never panics on valid types and never returns NaN: degenerate
+/// cases end with a failing [`StopReason`].
+pub fn isf(surface: &ObjectSurface, gripper: &Gripper, start: &IsfStart, params: &IsfParams) -> Result<IsfResult, IsfError> {
+    check_params(params)?;
+    if !(start.width_m.is_finite()
+        && start.scene_from_tool.translation.vector.iter().all(|c| c.is_finite())
+        && start.scene_from_tool.rotation.coords.iter().all(|c| c.is_finite()))
+    {
+        return Err(IsfError::NonFiniteStart);
+    }
+    let fingers = gripper.fingers().len();
+    let mut work = Work { pairs: Vec::new(), per_finger: vec![0; fingers] };
+
+    // Init (Alg. 1 line 2): place ∂F at (R_c, t_c, d0), the width clipped into the limits.
+    let mut pose = start.scene_from_tool;
+    let mut width = start.width_m.clamp(gripper.d_min_m(), gripper.d_max_m());
+    let mut iterations_per_level = vec![0; params.levels];
+    let mut stop = StopReason::Converged;
+
+    // Pyramid (line 3): coarse to fine.
+    'levels: for level in (0..params.levels).rev() {
+        // Line 4: downsample ∂F to S^f by 2^l; I_l = I0 / 2^l; ε_l = 2^l·ε0.
+        let sample = gripper.pyramid_level(level);
+        let scale = Real::from(1u32 << level);
+        let max_iter = (params.max_iterations >> level).max(1);
+        let eps = params.epsilon * scale;
+        let gate = params.distance_gate_m * scale;
+        // Line 5: S^f_0 ← S^f, e_s ← ∞, η ← 0.
+        let s0: Vec<Point3> = sample.iter().map(|&i| finger_point(gripper, i, &pose, width)).collect();
+        let mut e_s = Real::INFINITY;
+        let mut eta: Real = 0.0;
+        let mut it = 0;
+        stop = StopReason::IterationCap;
+        // Line 6: iterate until η ∈ [1 − ε_l, 1 + ε_l] or I_l iterations.
+        while it < max_iter {
+            it += 1;
+            // Line 7: e_{s,p} ← e_s.
+            let e_sp = e_s;
+            // Line 8: nearest neighbours on ∂O, re-queried every iteration.
+            correspond(surface, gripper, sample, &pose, width, &mut work.pairs);
+            // Line 9: drop duplicates, normal outliers, non-antipodal and distant pairs.
+            if let Err(reason) = filter(gripper, &pose, params, gate, level, &mut work) {
+                stop = reason;
+                iterations_per_level[level] = it;
+                break 'levels;
+            }
+            // Our addition: a finger without its pairs on a coarse level is inside the part or
+            // beside it; open the jaw (as a pick approaches open) so it meets the surface from
+            // outside instead of being dragged deeper by the other fingers.
+            if work.per_finger.iter().any(|&c| c < params.min_pairs_per_finger) {
+                width = gripper.d_max_m();
+            }
+            // Line 10: IPFO solves (R*, t*, δd*) on the fixed pairs.
+            let before = pose;
+            let before_width = width;
+            if !ipfo(gripper, params, &work.pairs, gate, &mut pose, &mut width) {
+                stop = StopReason::NumericalFailure;
+                pose = before;
+                width = before_width;
+                iterations_per_level[level] = it;
+                break 'levels;
+            }
+            // Lines 11–13: S^f, ∂F and d are updated through (pose, width).
+            // Line 14: e_s ← ‖S^f − S^f_0‖ (RMS), η ← e_s / e_{s,p}.
+            let (moved, step) = displacement(gripper, sample, &s0, &before, before_width, &pose, width);
+            e_s = moved;
+            eta = if e_sp.is_infinite() {
+                0.0
+            } else if e_sp > 0.0 {
+                e_s / e_sp
+            } else {
+                1.0
+            };
+            if (eta - 1.0).abs() <= eps || step < params.min_step_m {
+                stop = StopReason::Converged;
+                break;
+            }
+        }
+        let _ = eta;
+        iterations_per_level[level] = it;
+    }
+
+    Ok(evaluate(surface, gripper, params, pose, width, iterations_per_level, stop, &mut work))
+}
+
+fn check_params(p: &IsfParams) -> Result<(), IsfError> {
+    let bad = |name, value: Real, why| Err(IsfError::InvalidParameter { name, value, why });
+    if p.levels == 0 || p.levels > MAX_PYRAMID_LEVELS {
+        return bad("levels", p.levels as Real, "must be 1 to 8");
+    }
+    if p.max_iterations == 0 {
+        return bad("max_iterations", 0.0, "must be at least 1");
+    }
+    if !(p.epsilon.is_finite() && p.epsilon > 0.0) {
+        return bad("epsilon", p.epsilon, "must be positive");
+    }
+    if !(p.normal_weight_m.is_finite() && p.normal_weight_m >= 0.0) {
+        return bad("normal_weight_m", p.normal_weight_m, "must be zero or positive");
+    }
+    if !(p.distance_gate_m.is_finite() && p.distance_gate_m > 0.0) {
+        return bad("distance_gate_m", p.distance_gate_m, "must be positive");
+    }
+    for (name, v) in [("min_normal_angle_rad", p.min_normal_angle_rad), ("min_antipodal_angle_rad", p.min_antipodal_angle_rad)] {
+        if !(v.is_finite() && (0.0..=std::f64::consts::PI).contains(&v)) {
+            return bad(name, v, "must be between 0 and pi");
+        }
+    }
+    if p.min_pairs_per_finger == 0 {
+        return bad("min_pairs_per_finger", 0.0, "must be at least 1");
+    }
+    if p.ipfo_iterations == 0 {
+        return bad("ipfo_iterations", 0.0, "must be at least 1");
+    }
+    if !(p.min_step_m.is_finite() && p.min_step_m >= 0.0) {
+        return bad("min_step_m", p.min_step_m, "must be zero or positive");
+    }
+    if let Some(prior) = p.approach_prior {
+        if !(prior.weight_m.is_finite() && prior.weight_m >= 0.0) {
+            return bad("approach_prior.weight_m", prior.weight_m, "must be zero or positive");
+        }
+        if !((prior.direction.norm() - 1.0).abs() < 1e-6) {
+            return bad("approach_prior.direction", prior.direction.norm(), "must be a unit vector");
+        }
+    }
+    Ok(())
+}
+
+/// `p' = R·(p + δd·m) + t` for surface point `i`.
+fn finger_point(gripper: &Gripper, i: u32, pose: &Pose, width: Real) -> Point3 {
+    let s = &gripper.surface()[i as usize];
+    pose * (s.p + s.motion * (width - gripper.d0_m()))
+}
+
+fn correspond(surface: &ObjectSurface, gripper: &Gripper, sample: &[u32], pose: &Pose, width: Real, pairs: &mut Vec<Pair>) {
+    pairs.clear();
+    for &i in sample {
+        let p = finger_point(gripper, i, pose, width);
+        if let Some((object, dist2)) = surface.index.nearest(&p.cast::<f32>()) {
+            pairs.push(Pair {
+                surface: i,
+                object: object as u32,
+                dist2,
+                q: to_real(&surface.cloud.points()[object]),
+                nq: surface.normal(object),
+            });
+        }
+    }
+}
+
+/// The correspondence filters, in order. `Err` ends the run.
+fn filter(gripper: &Gripper, pose: &Pose, params: &IsfParams, gate: Real, level: usize, work: &mut Work) -> Result<(), StopReason> {
+    let pairs = &mut work.pairs;
+    // Duplicates: several finger points on one object point keep only the closest pair.
+    pairs.sort_unstable_by(|a, b| a.object.cmp(&b.object).then(a.dist2.total_cmp(&b.dist2)).then(a.surface.cmp(&b.surface)));
+    pairs.dedup_by(|later, first| later.object == first.object);
+    // Normal outliers: the finger normal and the object normal must face each other. (Per
+    // point rather than the finger's mean normal: a curved fingertip's normals fan out.)
+    let cos_normal = params.min_normal_angle_rad.cos();
+    pairs.retain(|pr| {
+        let n = pose.rotation * gripper.surface()[pr.surface as usize].n;
+        n.dot(&pr.nq) <= cos_normal
+    });
+    // Distance outliers: a gate that shrinks with the pyramid level.
+    let gate2 = (gate * gate) as f32;
+    pairs.retain(|pr| pr.dist2 <= gate2);
+    // Keep the surface order so that the solve is deterministic whatever the sort did.
+    pairs.sort_unstable_by_key(|pr| pr.surface);
+    // Too few pairs: the run fails. At the finest level every finger needs its minimum; on
+    // coarser levels a finger that has not reached the surface yet may be carried along by
+    // the others (a start with one finger inside the part recovers this way).
+    work.per_finger.iter_mut().for_each(|c| *c = 0);
+    for pr in pairs.iter() {
+        work.per_finger[gripper.surface()[pr.surface as usize].finger] += 1;
+    }
+    let short = work.per_finger.iter().enumerate().find(|(_, c)| **c < params.min_pairs_per_finger);
+    match short {
+        Some((finger, &count)) if level == 0 || pairs.len() < params.min_pairs_per_finger => {
+            Err(StopReason::TooFewCorrespondences { level, finger, pairs: count })
+        }
+        _ => Ok(()),
+    }
+}
+
+/// IPFO: block-coordinate descent over the palm pose and the jaw displacement, on fixed
+/// pairs. Returns false if the solve degenerated.
+fn ipfo(gripper: &Gripper, params: &IsfParams, pairs: &[Pair], max_translation_m: Real, pose: &mut Pose, width: &mut Real) -> bool {
+    let alpha = params.normal_weight_m;
+    let mut previous = Real::INFINITY;
+    for _ in 0..params.ipfo_iterations {
+        // Palm step, δd fixed: linearise R ≈ I + [ω]× about the patch centroid c and solve the
+        // 6×6 normal equations for x = [ω; t] over point-to-plane rows
+        // [(p̂ × n_q)ᵀ, n_qᵀ]·x = (q − p̂)·n_q and normal rows α[(n_p × n_q)ᵀ, 0]·x = −α(n_p·n_q + 1).
+        let placed: Vec<(Point3, Vector3, &SurfacePoint)> = pairs
+            .iter()
+            .map(|pr| {
+                let s = &gripper.surface()[pr.surface as usize];
+                (finger_point(gripper, pr.surface, pose, *width), pose.rotation * s.n, s)
+            })
+            .collect();
+        let c = placed.iter().map(|(p, _, _)| p.coords).sum::<Vector3>() / placed.len() as Real;
+        let mut h = Matrix6::<Real>::zeros();
+        let mut g = Vector6::<Real>::zeros();
+        for ((p, np, _), pr) in placed.iter().zip(pairs) {
+            let arm = p.coords - c;
+            let row = Vector6::new(0.0, 0.0, 0.0, pr.nq.x, pr.nq.y, pr.nq.z);
+            let mut row = row;
+            row.fixed_rows_mut::<3>(0).copy_from(&arm.cross(&pr.nq));
+            let b = (pr.q - p).dot(&pr.nq);
+            h += row * row.transpose();
+            g += row * b;
+            if alpha > 0.0 {
+                let mut nrow = Vector6::zeros();
+                nrow.fixed_rows_mut::<3>(0).copy_from(&(np.cross(&pr.nq) * alpha));
+                let nb = -alpha * (np.dot(&pr.nq) + 1.0);
+                h += nrow * nrow.transpose();
+                g += nrow * nb;
+            }
+        }
+        if let Some(prior) = params.approach_prior {
+            // Rows w·(ω × a) = w·(target − a), i.e. −w[a]×·ω = w·(target − a).
+            let a = pose.rotation * gripper.approach_axis();
+            let skew = -a.cross_matrix();
+            let w2 = prior.weight_m * prior.weight_m * pairs.len() as Real;
+            let rhs = prior.direction - a;
+            let block = skew.transpose() * skew * w2;
+            let mut hb = h.fixed_view_mut::<3, 3>(0, 0);
+            hb += block;
+            let mut gb = g.fixed_rows_mut::<3>(0);
+            gb += skew.transpose() * rhs * w2;
+        }
+        // Light damping keeps symmetric directions (sliding along a pin) from drifting.
+        let n = pairs.len() as Real;
+        for k in 0..3 {
+            h[(k, k)] += 2e-6 * n;
+            h[(k + 3, k + 3)] += 1e-5 * n;
+        }
+        let Some(x) = h.cholesky().map(|ch| ch.solve(&g)) else {
+            return false;
+        };
+        if !x.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        // A trust region: the linearisation holds for small steps only.
+        let omega = clamp_norm(Vector3::new(x[0], x[1], x[2]), MAX_ROTATION_STEP_RAD);
+        let tau = clamp_norm(Vector3::new(x[3], x[4], x[5]), max_translation_m);
+        // R ← exp([ω]×)·R, rotating about c, then translating by t.
+        let rot = Rotation::from_scaled_axis(omega);
+        let about_c = nalgebra::Translation3::from(c + tau) * rot * nalgebra::Translation3::from(-c);
+        *pose = about_c * *pose;
+
+        // Finger step, (R, t) fixed: residual H_i + K_i·Δ with H_i = (p̂_i − q_i)·n_q and
+        // K_i = (R·m_i)·n_q; closed form Δ* = −ΣK·H / ΣK², clipped to [d_min − d, d_max − d].
+        let (mut kh, mut kk) = (0.0, 0.0);
+        for pr in pairs {
+            let s = &gripper.surface()[pr.surface as usize];
+            let p = finger_point(gripper, pr.surface, pose, *width);
+            let k = (pose.rotation * s.motion).dot(&pr.nq);
+            kh += k * (p - pr.q).dot(&pr.nq);
+            kk += k * k;
+        }
+        if kk > 1e-12 {
+            let delta = (-kh / kk).clamp(gripper.d_min_m() - *width, gripper.d_max_m() - *width);
+            *width += delta;
+        }
+        // Stop when the error no longer changes.
+        let e = pair_error(gripper, pairs, pose, *width, alpha);
+        if !e.is_finite() {
+            return false;
+        }
+        if (previous - e).abs() <= 1e-3 * e + 1e-12 {
+            break;
+        }
+        previous = e;
+    }
+    true
+}
+
+/// Largest rotation of one palm step, radians.
+const MAX_ROTATION_STEP_RAD: Real = 0.1;
+
+fn clamp_norm(v: Vector3, max: Real) -> Vector3 {
+    let n = v.norm();
+    if n > max { v * (max / n) } else { v }
+}
+
+fn pair_error(gripper: &Gripper, pairs: &[Pair], pose: &Pose, width: Real, alpha: Real) -> Real {
+    if pairs.is_empty() {
+        return 0.0;
+    }
+    let total: Real = pairs
+        .iter()
+        .map(|pr| {
+            let s = &gripper.surface()[pr.surface as usize];
+            let p = finger_point(gripper, pr.surface, pose, width);
+            let d = (p - pr.q).dot(&pr.nq);
+            let a = (pose.rotation * s.n).dot(&pr.nq) + 1.0;
+            d * d + alpha * alpha * a * a
+        })
+        .sum();
+    total / pairs.len() as Real
+}
+
+/// RMS distance of the sample from its level start (`e_s`), and RMS of this iteration's step.
+fn displacement(gripper: &Gripper, sample: &[u32], s0: &[Point3], before: &Pose, before_width: Real, pose: &Pose, width: Real) -> (Real, Real) {
+    let (mut moved, mut step) = (0.0, 0.0);
+    for (&i, p0) in sample.iter().zip(s0) {
+        let now = finger_point(gripper, i, pose, width);
+        moved += (now - p0).norm_squared();
+        step += (now - finger_point(gripper, i, before, before_width)).norm_squared();
+    }
+    let n = sample.len().max(1) as Real;
+    ((moved / n).sqrt(), (step / n).sqrt())
+}
+
+/// Final correspondences at the result: fitting error, coverage, antipodality.
+#[allow(clippy::too_many_arguments)]
+fn evaluate(
+    surface: &ObjectSurface,
+    gripper: &Gripper,
+    params: &IsfParams,
+    pose: Pose,
+    width: Real,
+    iterations_per_level: Vec<usize>,
+    mut stop: StopReason,
+    work: &mut Work,
+) -> IsfResult {
+    let fingers = gripper.fingers().len();
+    let sample = gripper.pyramid_level(0);
+    correspond(surface, gripper, sample, &pose, width, &mut work.pairs);
+    let final_check = filter(gripper, &pose, params, params.distance_gate_m, 0, work);
+    if let (Err(reason), true) = (final_check, stop.is_usable()) {
+        stop = reason;
+    }
+    let pairs = &work.pairs;
+    let mut patch = vec![Vector3::zeros(); fingers];
+    let mut counts = vec![0usize; fingers];
+    let mut sq = 0.0;
+    for pr in pairs {
+        let f = gripper.surface()[pr.surface as usize].finger;
+        patch[f] += pr.nq;
+        counts[f] += 1;
+        let p = finger_point(gripper, pr.surface, &pose, width);
+        sq += (p - pr.q).dot(&pr.nq).powi(2);
+    }
+    let patch_normals: Vec<Vector3> = patch.iter().map(|n| n.try_normalize(1e-12).unwrap_or_else(Vector3::zeros)).collect();
+    let antipodal = is_antipodal(gripper, &patch_normals, params.min_antipodal_angle_rad);
+    if !antipodal && stop.is_usable() {
+        stop = StopReason::NotAntipodal;
+    }
+    let fitting_error = pair_error(gripper, pairs, &pose, width, params.normal_weight_m);
+    let per_finger_points = |j: usize| sample.iter().filter(|&&i| gripper.surface()[i as usize].finger == j).count().max(1);
+    let coverage = (0..fingers).map(|j| counts[j] as Real / per_finger_points(j) as Real).collect();
+    let rms_distance_m = if pairs.is_empty() { 0.0 } else { (sq / pairs.len() as Real).sqrt() };
+    let contact_width_m = contact_width(gripper, pairs, &pose, width);
+    let limit_tol = 1e-6;
+    IsfResult {
+        scene_from_tool: pose,
+        width_m: width,
+        contact_width_m,
+        width_at_limit: width <= gripper.d_min_m() + limit_tol || width >= gripper.d_max_m() - limit_tol,
+        fitting_error: if fitting_error.is_finite() { fitting_error } else { Real::MAX },
+        rms_distance_m,
+        coverage,
+        patch_normals,
+        inlier_pairs: pairs.len(),
+        antipodal,
+        iterations_per_level,
+        stop,
+    }
+}
+
+/// The jaw width at which the 90th-percentile pair neither penetrates nor gaps: pair `i`
+/// needs `Δ_i = −(p_i − q_i)·n_q / K_i` more width, `K_i = (R·m_i)·n_q`.
+fn contact_width(gripper: &Gripper, pairs: &[Pair], pose: &Pose, width: Real) -> Real {
+    let mut needed: Vec<Real> = pairs
+        .iter()
+        .filter_map(|pr| {
+            let s = &gripper.surface()[pr.surface as usize];
+            let k = (pose.rotation * s.motion).dot(&pr.nq);
+            // Pairs whose normal is nearly across the jaw motion say little about the width.
+            (k > 0.1).then(|| -(finger_point(gripper, pr.surface, pose, width) - pr.q).dot(&pr.nq) / k)
+        })
+        .collect();
+    if needed.is_empty() {
+        return width;
+    }
+    needed.sort_by(Real::total_cmp);
+    let p90 = needed[(needed.len() - 1) * 9 / 10];
+    (width + p90).clamp(gripper.d_min_m(), gripper.d_max_m())
+}
+
+/// Every pair of opposing fingers (couplings of opposite sign) must have patch normals at least
+/// `min_angle` apart.
+fn is_antipodal(gripper: &Gripper, patch_normals: &[Vector3], min_angle: Real) -> bool {
+    let cos_max = min_angle.cos();
+    let jaw = gripper.jaw_axis();
+    let fingers = gripper.fingers();
+    for (a, fa) in fingers.iter().enumerate() {
+        for (b, fb) in fingers.iter().enumerate().skip(a + 1) {
+            if fa.motion.dot(&jaw) * fb.motion.dot(&jaw) < 0.0 && patch_normals[a].dot(&patch_normals[b]) > cos_max {
+                return false;
+            }
+        }
+    }
+    true
+}
