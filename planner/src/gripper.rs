@@ -49,7 +49,9 @@ pub enum GripperError {
         field: String,
     },
     /// The width limits contradict each other or the reference width.
-    #[error("width limits contradict: need 0 <= d_min_m ({d_min_m}) <= d0_m ({d0_m}) <= d_max_m ({d_max_m})")]
+    #[error(
+        "width limits contradict: need 0 <= d_min_m ({d_min_m}) <= d0_m ({d0_m}) <= d_max_m ({d_max_m})"
+    )]
     WidthLimits {
         /// Smallest width, metres.
         d_min_m: Real,
@@ -81,7 +83,9 @@ pub enum GripperError {
         value: Real,
     },
     /// No pair of fingers closes toward each other.
-    #[error("the fingers must include at least one with negative and one with positive coupling, so that the jaw closes on something")]
+    #[error(
+        "the fingers must include at least one with negative and one with positive coupling, so that the jaw closes on something"
+    )]
     NoOpposingFingers,
     /// Points and normals disagree in count.
     #[error("fingers[{finger}].surface has {points} points but {normals} normals")]
@@ -104,7 +108,9 @@ pub enum GripperError {
         index: usize,
     },
     /// Both explicit points and a mesh were given, or neither.
-    #[error("fingers[{finger}].surface must give either points_m/normals or mesh, not both or neither")]
+    #[error(
+        "fingers[{finger}].surface must give either points_m/normals or mesh, not both or neither"
+    )]
     SurfaceSource {
         /// Finger index.
         finger: usize,
@@ -287,20 +293,31 @@ pub struct Gripper {
 impl Gripper {
     /// Parses and validates a TOML gripper file.
     pub fn from_toml(text: &str) -> Result<Self, GripperError> {
-        let spec: GripperSpec = toml::from_str(text).map_err(|e| GripperError::Parse(e.to_string()))?;
+        let spec: GripperSpec =
+            toml::from_str(text).map_err(|e| GripperError::Parse(e.to_string()))?;
         Self::new(spec)
     }
 
     /// Validates a spec.
     pub fn new(spec: GripperSpec) -> Result<Self, GripperError> {
         if spec.name.trim().is_empty() {
-            return Err(GripperError::Empty { field: "name".into() });
+            return Err(GripperError::Empty {
+                field: "name".into(),
+            });
         }
-        for (field, v) in [("d_min_m", spec.d_min_m), ("d_max_m", spec.d_max_m), ("d0_m", spec.d0_m)] {
+        for (field, v) in [
+            ("d_min_m", spec.d_min_m),
+            ("d_max_m", spec.d_max_m),
+            ("d0_m", spec.d0_m),
+        ] {
             finite(field, v)?;
         }
         if !(0.0 <= spec.d_min_m && spec.d_min_m <= spec.d0_m && spec.d0_m <= spec.d_max_m) {
-            return Err(GripperError::WidthLimits { d_min_m: spec.d_min_m, d0_m: spec.d0_m, d_max_m: spec.d_max_m });
+            return Err(GripperError::WidthLimits {
+                d_min_m: spec.d_min_m,
+                d0_m: spec.d0_m,
+                d_max_m: spec.d_max_m,
+            });
         }
         let jaw = unit("jaw_axis", spec.jaw_axis)?;
         let approach = unit("approach_axis", spec.approach_axis)?;
@@ -309,7 +326,9 @@ impl Gripper {
             return Err(GripperError::AxesNotPerpendicular { dot });
         }
         if spec.fingers.len() < 2 {
-            return Err(GripperError::Empty { field: "fingers (at least two)".into() });
+            return Err(GripperError::Empty {
+                field: "fingers (at least two)".into(),
+            });
         }
         let palm = spec
             .palm
@@ -322,7 +341,10 @@ impl Gripper {
         for (j, f) in spec.fingers.iter().enumerate() {
             finite(&format!("fingers[{j}].coupling"), f.coupling)?;
             if f.coupling == 0.0 {
-                return Err(GripperError::ZeroCoupling { finger: j, value: f.coupling });
+                return Err(GripperError::ZeroCoupling {
+                    finger: j,
+                    value: f.coupling,
+                });
             }
             let axis = match f.axis {
                 Some(a) => unit(&format!("fingers[{j}].axis"), a)?,
@@ -342,17 +364,43 @@ impl Gripper {
                 .enumerate()
                 .map(|(i, b)| body(&format!("fingers[{j}].collision[{i}]"), b))
                 .collect::<Result<Vec<_>, _>>()?;
-            fingers.push(Finger { name: f.name.clone(), motion, bodies, surface_points: points.len() });
-            surface.extend(points.into_iter().zip(normals).map(|(p, n)| SurfacePoint { p, n, finger: j, motion }));
+            fingers.push(Finger {
+                name: f.name.clone(),
+                motion,
+                bodies,
+                surface_points: points.len(),
+            });
+            surface.extend(points.into_iter().zip(normals).map(|(p, n)| SurfacePoint {
+                p,
+                n,
+                finger: j,
+                motion,
+            }));
         }
-        if !(fingers.iter().any(|f| f.motion.dot(&jaw) < 0.0) && fingers.iter().any(|f| f.motion.dot(&jaw) > 0.0)) {
+        if !(fingers.iter().any(|f| f.motion.dot(&jaw) < 0.0)
+            && fingers.iter().any(|f| f.motion.dot(&jaw) > 0.0))
+        {
             return Err(GripperError::NoOpposingFingers);
         }
         if surface.len() > MAX_SURFACE_POINTS {
-            return Err(GripperError::TooManyPoints { points: surface.len(), max: MAX_SURFACE_POINTS });
+            return Err(GripperError::TooManyPoints {
+                points: surface.len(),
+                max: MAX_SURFACE_POINTS,
+            });
         }
         let pyramid = build_pyramid(&surface, fingers.len());
-        Ok(Self { d_min: spec.d_min_m, d_max: spec.d_max_m, d0: spec.d0_m, approach, jaw, fingers, palm, surface, pyramid, spec })
+        Ok(Self {
+            d_min: spec.d_min_m,
+            d_max: spec.d_max_m,
+            d0: spec.d0_m,
+            approach,
+            jaw,
+            fingers,
+            palm,
+            surface,
+            pyramid,
+            spec,
+        })
     }
 
     /// The spec it was validated from (for echoing and serialising).
@@ -416,7 +464,11 @@ impl Gripper {
     #[must_use]
     pub fn surface_cloud(&self, width_m: Real) -> PointCloud {
         let delta = width_m - self.d0;
-        let points = self.surface.iter().map(|s| (s.p + s.motion * delta).cast::<f32>()).collect();
+        let points = self
+            .surface
+            .iter()
+            .map(|s| (s.p + s.motion * delta).cast::<f32>())
+            .collect();
         let normals = self.surface.iter().map(|s| s.n.cast::<f32>()).collect();
         PointCloud::with_normals(points, normals).unwrap_or_default()
     }
@@ -428,14 +480,22 @@ impl Gripper {
 }
 
 fn finite(field: &str, v: Real) -> Result<(), GripperError> {
-    if v.is_finite() { Ok(()) } else { Err(GripperError::NonFinite { field: field.to_owned() }) }
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(GripperError::NonFinite {
+            field: field.to_owned(),
+        })
+    }
 }
 
 fn vec3(field: &str, v: [Real; 3]) -> Result<Vector3, GripperError> {
     if v.iter().all(|c| c.is_finite()) {
         Ok(Vector3::from(v))
     } else {
-        Err(GripperError::NonFinite { field: field.to_owned() })
+        Err(GripperError::NonFinite {
+            field: field.to_owned(),
+        })
     }
 }
 
@@ -443,20 +503,32 @@ fn unit(field: &str, v: [Real; 3]) -> Result<Vector3, GripperError> {
     let v = vec3(field, v)?;
     let length = v.norm();
     if (length - 1.0).abs() > UNIT_TOLERANCE {
-        return Err(GripperError::NotUnit { field: field.to_owned(), length });
+        return Err(GripperError::NotUnit {
+            field: field.to_owned(),
+            length,
+        });
     }
     Ok(v / length)
 }
 
 fn body(field: &str, spec: &BodySpec) -> Result<Body, GripperError> {
     match spec {
-        BodySpec::Box { center_m, half_extents_m } => {
+        BodySpec::Box {
+            center_m,
+            half_extents_m,
+        } => {
             let center = Point3::from(vec3(&format!("{field}.center_m"), *center_m)?);
             let half_extents = vec3(&format!("{field}.half_extents_m"), *half_extents_m)?;
             if half_extents.iter().any(|&h| h <= 0.0) {
-                return Err(GripperError::BadBody { field: field.to_owned(), why: "half_extents_m must all be positive".into() });
+                return Err(GripperError::BadBody {
+                    field: field.to_owned(),
+                    why: "half_extents_m must all be positive".into(),
+                });
             }
-            Ok(Body::Box { center, half_extents })
+            Ok(Body::Box {
+                center,
+                half_extents,
+            })
         }
         BodySpec::Hull { points_m } => {
             let points = points_m
@@ -477,17 +549,28 @@ fn body(field: &str, spec: &BodySpec) -> Result<Body, GripperError> {
 
 /// Whether some four of the points enclose a positive volume.
 fn spans_volume(points: &[Point3]) -> bool {
-    let Some(a) = points.first() else { return false };
-    let Some(b) = points.iter().max_by(|p, q| (*p - a).norm_squared().total_cmp(&(*q - a).norm_squared())) else {
+    let Some(a) = points.first() else {
+        return false;
+    };
+    let Some(b) = points
+        .iter()
+        .max_by(|p, q| (*p - a).norm_squared().total_cmp(&(*q - a).norm_squared()))
+    else {
         return false;
     };
     let ab = b - a;
-    let Some(c) = points.iter().max_by(|p, q| ab.cross(&(*p - a)).norm().total_cmp(&ab.cross(&(*q - a)).norm())) else {
+    let Some(c) = points.iter().max_by(|p, q| {
+        ab.cross(&(*p - a))
+            .norm()
+            .total_cmp(&ab.cross(&(*q - a)).norm())
+    }) else {
         return false;
     };
     let normal = ab.cross(&(c - a));
     let scale = ab.norm().powi(3).max(Real::MIN_POSITIVE);
-    points.iter().any(|p| (normal.dot(&(p - a))).abs() / scale > 1e-9)
+    points
+        .iter()
+        .any(|p| (normal.dot(&(p - a))).abs() / scale > 1e-9)
 }
 
 fn finger_surface(j: usize, s: &SurfaceSpec) -> Result<(Vec<Point3>, Vec<Vector3>), GripperError> {
@@ -496,13 +579,19 @@ fn finger_surface(j: usize, s: &SurfaceSpec) -> Result<(Vec<Point3>, Vec<Vector3
         (Some(mesh), false) => sample_mesh(j, mesh),
         (None, true) => {
             if s.points_m.len() != s.normals.len() {
-                return Err(GripperError::NormalCount { finger: j, points: s.points_m.len(), normals: s.normals.len() });
+                return Err(GripperError::NormalCount {
+                    finger: j,
+                    points: s.points_m.len(),
+                    normals: s.normals.len(),
+                });
             }
             let points = s
                 .points_m
                 .iter()
                 .enumerate()
-                .map(|(i, p)| vec3(&format!("fingers[{j}].surface.points_m[{i}]"), *p).map(Point3::from))
+                .map(|(i, p)| {
+                    vec3(&format!("fingers[{j}].surface.points_m[{i}]"), *p).map(Point3::from)
+                })
                 .collect::<Result<Vec<_>, _>>()?;
             let normals = s
                 .normals
@@ -512,7 +601,9 @@ fn finger_surface(j: usize, s: &SurfaceSpec) -> Result<(Vec<Point3>, Vec<Vector3
                 .collect::<Result<Vec<_>, _>>()?;
             Ok((points, normals))
         }
-        (None, false) => Err(GripperError::Empty { field: format!("fingers[{j}].surface") }),
+        (None, false) => Err(GripperError::Empty {
+            field: format!("fingers[{j}].surface"),
+        }),
         (Some(_), true) => Err(GripperError::SurfaceSource { finger: j }),
     }
 }
@@ -521,7 +612,10 @@ fn finger_surface(j: usize, s: &SurfaceSpec) -> Result<(Vec<Point3>, Vec<Vector3
 fn sample_mesh(j: usize, mesh: &MeshSpec) -> Result<(Vec<Point3>, Vec<Vector3>), GripperError> {
     let bad = |why: String| GripperError::BadMesh { finger: j, why };
     if !(mesh.spacing_m.is_finite() && mesh.spacing_m > 0.0) {
-        return Err(bad(format!("spacing_m must be a positive number of metres (got {})", mesh.spacing_m)));
+        return Err(bad(format!(
+            "spacing_m must be a positive number of metres (got {})",
+            mesh.spacing_m
+        )));
     }
     if mesh.triangles.is_empty() {
         return Err(bad("triangles must not be empty".into()));
@@ -530,13 +624,19 @@ fn sample_mesh(j: usize, mesh: &MeshSpec) -> Result<(Vec<Point3>, Vec<Vector3>),
         .vertices_m
         .iter()
         .enumerate()
-        .map(|(i, v)| vec3(&format!("fingers[{j}].surface.mesh.vertices_m[{i}]"), *v).map(Point3::from))
+        .map(|(i, v)| {
+            vec3(&format!("fingers[{j}].surface.mesh.vertices_m[{i}]"), *v).map(Point3::from)
+        })
         .collect::<Result<Vec<_>, _>>()?;
     let (mut points, mut normals) = (Vec::new(), Vec::new());
     for (t, tri) in mesh.triangles.iter().enumerate() {
         let corner = |k: usize| {
             vertices.get(tri[k]).copied().ok_or_else(|| {
-                bad(format!("triangle {t} names vertex {} but there are {} vertices", tri[k], vertices.len()))
+                bad(format!(
+                    "triangle {t} names vertex {} but there are {} vertices",
+                    tri[k],
+                    vertices.len()
+                ))
             })
         };
         let (a, b, c) = (corner(0)?, corner(1)?, corner(2)?);
@@ -546,12 +646,18 @@ fn sample_mesh(j: usize, mesh: &MeshSpec) -> Result<(Vec<Point3>, Vec<Vector3>),
         let longest = (b - a).norm().max((c - b).norm()).max((a - c).norm());
         let steps = ((longest / mesh.spacing_m).ceil() as usize).max(1);
         if points.len() + steps * steps > MAX_SURFACE_POINTS {
-            return Err(GripperError::TooManyPoints { points: points.len() + steps * steps, max: MAX_SURFACE_POINTS });
+            return Err(GripperError::TooManyPoints {
+                points: points.len() + steps * steps,
+                max: MAX_SURFACE_POINTS,
+            });
         }
         // Cell centres of a barycentric grid with `steps` divisions per edge.
         for u in 0..steps {
             for v in 0..steps - u {
-                let (fu, fv) = ((u as Real + 1.0 / 3.0) / steps as Real, (v as Real + 1.0 / 3.0) / steps as Real);
+                let (fu, fv) = (
+                    (u as Real + 1.0 / 3.0) / steps as Real,
+                    (v as Real + 1.0 / 3.0) / steps as Real,
+                );
                 points.push(a + (b - a) * fu + (c - a) * fv);
                 normals.push(n);
             }
@@ -565,8 +671,13 @@ fn sample_mesh(j: usize, mesh: &MeshSpec) -> Result<(Vec<Point3>, Vec<Vector3>),
 fn build_pyramid(surface: &[SurfacePoint], fingers: usize) -> Vec<Vec<u32>> {
     let all: Vec<u32> = (0..surface.len() as u32).collect();
     let mut levels = vec![all];
-    let members: Vec<Vec<u32>> =
-        (0..fingers).map(|j| (0..surface.len() as u32).filter(|&i| surface[i as usize].finger == j).collect()).collect();
+    let members: Vec<Vec<u32>> = (0..fingers)
+        .map(|j| {
+            (0..surface.len() as u32)
+                .filter(|&i| surface[i as usize].finger == j)
+                .collect()
+        })
+        .collect();
     let spacing: Vec<Real> = members
         .iter()
         .map(|m| mean_spacing(&m.iter().map(|&i| surface[i as usize].p).collect::<Vec<_>>()))
@@ -603,8 +714,16 @@ fn voxel_sample(surface: &[SurfacePoint], members: &[u32], edge: Real) -> Vec<u3
         .iter()
         .map(|&i| {
             let p = surface[i as usize].p;
-            let key = [(p.x / edge).floor() as i64, (p.y / edge).floor() as i64, (p.z / edge).floor() as i64];
-            let centre = Vector3::new(key[0] as Real + 0.5, key[1] as Real + 0.5, key[2] as Real + 0.5) * edge;
+            let key = [
+                (p.x / edge).floor() as i64,
+                (p.y / edge).floor() as i64,
+                (p.z / edge).floor() as i64,
+            ];
+            let centre = Vector3::new(
+                key[0] as Real + 0.5,
+                key[1] as Real + 0.5,
+                key[2] as Real + 0.5,
+            ) * edge;
             (key, (p.coords - centre).norm_squared(), i)
         })
         .collect();
@@ -624,7 +743,8 @@ fn mean_spacing(points: &[Point3]) -> Real {
         .iter()
         .map(|p| {
             let near = index.nearest_n(p, 2);
-            near.get(1).map_or(0.0, |&k| Real::from((stored[k] - p).norm()))
+            near.get(1)
+                .map_or(0.0, |&k| Real::from((stored[k] - p).norm()))
         })
         .sum();
     (total / points.len() as Real).max(1e-6)

@@ -51,7 +51,9 @@ impl ObjectSurface {
 
     fn normal(&self, i: usize) -> Vector3 {
         // `new` guarantees normals are present.
-        self.cloud.normals().map_or_else(Vector3::z, |n| to_real_vec(&n[i]))
+        self.cloud
+            .normals()
+            .map_or_else(Vector3::z, |n| to_real_vec(&n[i]))
     }
 }
 
@@ -221,16 +223,34 @@ struct Work {
 
 /// Runs ISF from `start`. Never panics on valid types and never returns NaN: degenerate
 /// cases end with a failing [`StopReason`].
-pub fn isf(surface: &ObjectSurface, gripper: &Gripper, start: &IsfStart, params: &IsfParams) -> Result<IsfResult, IsfError> {
+pub fn isf(
+    surface: &ObjectSurface,
+    gripper: &Gripper,
+    start: &IsfStart,
+    params: &IsfParams,
+) -> Result<IsfResult, IsfError> {
     check_params(params)?;
     if !(start.width_m.is_finite()
-        && start.scene_from_tool.translation.vector.iter().all(|c| c.is_finite())
-        && start.scene_from_tool.rotation.coords.iter().all(|c| c.is_finite()))
+        && start
+            .scene_from_tool
+            .translation
+            .vector
+            .iter()
+            .all(|c| c.is_finite())
+        && start
+            .scene_from_tool
+            .rotation
+            .coords
+            .iter()
+            .all(|c| c.is_finite()))
     {
         return Err(IsfError::NonFiniteStart);
     }
     let fingers = gripper.fingers().len();
-    let mut work = Work { pairs: Vec::new(), per_finger: vec![0; fingers] };
+    let mut work = Work {
+        pairs: Vec::new(),
+        per_finger: vec![0; fingers],
+    };
 
     // Init (Alg. 1 line 2): place ∂F at (R_c, t_c, d0), the width clipped into the limits.
     let mut pose = start.scene_from_tool;
@@ -247,7 +267,10 @@ pub fn isf(surface: &ObjectSurface, gripper: &Gripper, start: &IsfStart, params:
         let eps = params.epsilon * scale;
         let gate = params.distance_gate_m * scale;
         // Line 5: S^f_0 ← S^f, e_s ← ∞, η ← 0.
-        let s0: Vec<Point3> = sample.iter().map(|&i| finger_point(gripper, i, &pose, width)).collect();
+        let s0: Vec<Point3> = sample
+            .iter()
+            .map(|&i| finger_point(gripper, i, &pose, width))
+            .collect();
         let mut e_s = Real::INFINITY;
         let mut eta: Real = 0.0;
         let mut it = 0;
@@ -268,7 +291,11 @@ pub fn isf(surface: &ObjectSurface, gripper: &Gripper, start: &IsfStart, params:
             // Our addition: a finger without its pairs on a coarse level is inside the part or
             // beside it; open the jaw (as a pick approaches open) so it meets the surface from
             // outside instead of being dragged deeper by the other fingers.
-            if work.per_finger.iter().any(|&c| c < params.min_pairs_per_finger) {
+            if work
+                .per_finger
+                .iter()
+                .any(|&c| c < params.min_pairs_per_finger)
+            {
                 width = gripper.d_max_m();
             }
             // Line 10: IPFO solves (R*, t*, δd*) on the fixed pairs.
@@ -283,7 +310,8 @@ pub fn isf(surface: &ObjectSurface, gripper: &Gripper, start: &IsfStart, params:
             }
             // Lines 11–13: S^f, ∂F and d are updated through (pose, width).
             // Line 14: e_s ← ‖S^f − S^f_0‖ (RMS), η ← e_s / e_{s,p}.
-            let (moved, step) = displacement(gripper, sample, &s0, &before, before_width, &pose, width);
+            let (moved, step) =
+                displacement(gripper, sample, &s0, &before, before_width, &pose, width);
             e_s = moved;
             eta = if e_sp.is_infinite() {
                 0.0
@@ -301,7 +329,16 @@ pub fn isf(surface: &ObjectSurface, gripper: &Gripper, start: &IsfStart, params:
         iterations_per_level[level] = it;
     }
 
-    Ok(evaluate(surface, gripper, params, pose, width, iterations_per_level, stop, &mut work))
+    Ok(evaluate(
+        surface,
+        gripper,
+        params,
+        pose,
+        width,
+        iterations_per_level,
+        stop,
+        &mut work,
+    ))
 }
 
 fn check_params(p: &IsfParams) -> Result<(), IsfError> {
@@ -316,12 +353,19 @@ fn check_params(p: &IsfParams) -> Result<(), IsfError> {
         return bad("epsilon", p.epsilon, "must be positive");
     }
     if !(p.normal_weight_m.is_finite() && p.normal_weight_m >= 0.0) {
-        return bad("normal_weight_m", p.normal_weight_m, "must be zero or positive");
+        return bad(
+            "normal_weight_m",
+            p.normal_weight_m,
+            "must be zero or positive",
+        );
     }
     if !(p.distance_gate_m.is_finite() && p.distance_gate_m > 0.0) {
         return bad("distance_gate_m", p.distance_gate_m, "must be positive");
     }
-    for (name, v) in [("min_normal_angle_rad", p.min_normal_angle_rad), ("min_antipodal_angle_rad", p.min_antipodal_angle_rad)] {
+    for (name, v) in [
+        ("min_normal_angle_rad", p.min_normal_angle_rad),
+        ("min_antipodal_angle_rad", p.min_antipodal_angle_rad),
+    ] {
         if !(v.is_finite() && (0.0..=std::f64::consts::PI).contains(&v)) {
             return bad(name, v, "must be between 0 and pi");
         }
@@ -337,10 +381,18 @@ fn check_params(p: &IsfParams) -> Result<(), IsfError> {
     }
     if let Some(prior) = p.approach_prior {
         if !(prior.weight_m.is_finite() && prior.weight_m >= 0.0) {
-            return bad("approach_prior.weight_m", prior.weight_m, "must be zero or positive");
+            return bad(
+                "approach_prior.weight_m",
+                prior.weight_m,
+                "must be zero or positive",
+            );
         }
         if !((prior.direction.norm() - 1.0).abs() < 1e-6) {
-            return bad("approach_prior.direction", prior.direction.norm(), "must be a unit vector");
+            return bad(
+                "approach_prior.direction",
+                prior.direction.norm(),
+                "must be a unit vector",
+            );
         }
     }
     Ok(())
@@ -352,7 +404,14 @@ fn finger_point(gripper: &Gripper, i: u32, pose: &Pose, width: Real) -> Point3 {
     pose * (s.p + s.motion * (width - gripper.d0_m()))
 }
 
-fn correspond(surface: &ObjectSurface, gripper: &Gripper, sample: &[u32], pose: &Pose, width: Real, pairs: &mut Vec<Pair>) {
+fn correspond(
+    surface: &ObjectSurface,
+    gripper: &Gripper,
+    sample: &[u32],
+    pose: &Pose,
+    width: Real,
+    pairs: &mut Vec<Pair>,
+) {
     pairs.clear();
     for &i in sample {
         let p = finger_point(gripper, i, pose, width);
@@ -369,10 +428,22 @@ fn correspond(surface: &ObjectSurface, gripper: &Gripper, sample: &[u32], pose: 
 }
 
 /// The correspondence filters, in order. `Err` ends the run.
-fn filter(gripper: &Gripper, pose: &Pose, params: &IsfParams, gate: Real, level: usize, work: &mut Work) -> Result<(), StopReason> {
+fn filter(
+    gripper: &Gripper,
+    pose: &Pose,
+    params: &IsfParams,
+    gate: Real,
+    level: usize,
+    work: &mut Work,
+) -> Result<(), StopReason> {
     let pairs = &mut work.pairs;
     // Duplicates: several finger points on one object point keep only the closest pair.
-    pairs.sort_unstable_by(|a, b| a.object.cmp(&b.object).then(a.dist2.total_cmp(&b.dist2)).then(a.surface.cmp(&b.surface)));
+    pairs.sort_unstable_by(|a, b| {
+        a.object
+            .cmp(&b.object)
+            .then(a.dist2.total_cmp(&b.dist2))
+            .then(a.surface.cmp(&b.surface))
+    });
     pairs.dedup_by(|later, first| later.object == first.object);
     // Normal outliers: the finger normal and the object normal must face each other. (Per
     // point rather than the finger's mean normal: a curved fingertip's normals fan out.)
@@ -393,10 +464,18 @@ fn filter(gripper: &Gripper, pose: &Pose, params: &IsfParams, gate: Real, level:
     for pr in pairs.iter() {
         work.per_finger[gripper.surface()[pr.surface as usize].finger] += 1;
     }
-    let short = work.per_finger.iter().enumerate().find(|(_, c)| **c < params.min_pairs_per_finger);
+    let short = work
+        .per_finger
+        .iter()
+        .enumerate()
+        .find(|(_, c)| **c < params.min_pairs_per_finger);
     match short {
         Some((finger, &count)) if level == 0 || pairs.len() < params.min_pairs_per_finger => {
-            Err(StopReason::TooFewCorrespondences { level, finger, pairs: count })
+            Err(StopReason::TooFewCorrespondences {
+                level,
+                finger,
+                pairs: count,
+            })
         }
         _ => Ok(()),
     }
@@ -404,7 +483,14 @@ fn filter(gripper: &Gripper, pose: &Pose, params: &IsfParams, gate: Real, level:
 
 /// IPFO: block-coordinate descent over the palm pose and the jaw displacement, on fixed
 /// pairs. Returns false if the solve degenerated.
-fn ipfo(gripper: &Gripper, params: &IsfParams, pairs: &[Pair], max_translation_m: Real, pose: &mut Pose, width: &mut Real) -> bool {
+fn ipfo(
+    gripper: &Gripper,
+    params: &IsfParams,
+    pairs: &[Pair],
+    max_translation_m: Real,
+    pose: &mut Pose,
+    width: &mut Real,
+) -> bool {
     let alpha = params.normal_weight_m;
     let mut previous = Real::INFINITY;
     for _ in 0..params.ipfo_iterations {
@@ -415,7 +501,11 @@ fn ipfo(gripper: &Gripper, params: &IsfParams, pairs: &[Pair], max_translation_m
             .iter()
             .map(|pr| {
                 let s = &gripper.surface()[pr.surface as usize];
-                (finger_point(gripper, pr.surface, pose, *width), pose.rotation * s.n, s)
+                (
+                    finger_point(gripper, pr.surface, pose, *width),
+                    pose.rotation * s.n,
+                    s,
+                )
             })
             .collect();
         let c = placed.iter().map(|(p, _, _)| p.coords).sum::<Vector3>() / placed.len() as Real;
@@ -431,7 +521,8 @@ fn ipfo(gripper: &Gripper, params: &IsfParams, pairs: &[Pair], max_translation_m
             g += row * b;
             if alpha > 0.0 {
                 let mut nrow = Vector6::zeros();
-                nrow.fixed_rows_mut::<3>(0).copy_from(&(np.cross(&pr.nq) * alpha));
+                nrow.fixed_rows_mut::<3>(0)
+                    .copy_from(&(np.cross(&pr.nq) * alpha));
                 let nb = -alpha * (np.dot(&pr.nq) + 1.0);
                 h += nrow * nrow.transpose();
                 g += nrow * nb;
@@ -466,7 +557,8 @@ fn ipfo(gripper: &Gripper, params: &IsfParams, pairs: &[Pair], max_translation_m
         let tau = clamp_norm(Vector3::new(x[3], x[4], x[5]), max_translation_m);
         // R ← exp([ω]×)·R, rotating about c, then translating by t.
         let rot = Rotation::from_scaled_axis(omega);
-        let about_c = nalgebra::Translation3::from(c + tau) * rot * nalgebra::Translation3::from(-c);
+        let about_c =
+            nalgebra::Translation3::from(c + tau) * rot * nalgebra::Translation3::from(-c);
         *pose = about_c * *pose;
 
         // Finger step, (R, t) fixed: residual H_i + K_i·Δ with H_i = (p̂_i − q_i)·n_q and
@@ -522,7 +614,15 @@ fn pair_error(gripper: &Gripper, pairs: &[Pair], pose: &Pose, width: Real, alpha
 }
 
 /// RMS distance of the sample from its level start (`e_s`), and RMS of this iteration's step.
-fn displacement(gripper: &Gripper, sample: &[u32], s0: &[Point3], before: &Pose, before_width: Real, pose: &Pose, width: Real) -> (Real, Real) {
+fn displacement(
+    gripper: &Gripper,
+    sample: &[u32],
+    s0: &[Point3],
+    before: &Pose,
+    before_width: Real,
+    pose: &Pose,
+    width: Real,
+) -> (Real, Real) {
     let (mut moved, mut step) = (0.0, 0.0);
     for (&i, p0) in sample.iter().zip(s0) {
         let now = finger_point(gripper, i, pose, width);
@@ -563,23 +663,43 @@ fn evaluate(
         let p = finger_point(gripper, pr.surface, &pose, width);
         sq += (p - pr.q).dot(&pr.nq).powi(2);
     }
-    let patch_normals: Vec<Vector3> = patch.iter().map(|n| n.try_normalize(1e-12).unwrap_or_else(Vector3::zeros)).collect();
+    let patch_normals: Vec<Vector3> = patch
+        .iter()
+        .map(|n| n.try_normalize(1e-12).unwrap_or_else(Vector3::zeros))
+        .collect();
     let antipodal = is_antipodal(gripper, &patch_normals, params.min_antipodal_angle_rad);
     if !antipodal && stop.is_usable() {
         stop = StopReason::NotAntipodal;
     }
     let fitting_error = pair_error(gripper, pairs, &pose, width, params.normal_weight_m);
-    let per_finger_points = |j: usize| sample.iter().filter(|&&i| gripper.surface()[i as usize].finger == j).count().max(1);
-    let coverage = (0..fingers).map(|j| counts[j] as Real / per_finger_points(j) as Real).collect();
-    let rms_distance_m = if pairs.is_empty() { 0.0 } else { (sq / pairs.len() as Real).sqrt() };
+    let per_finger_points = |j: usize| {
+        sample
+            .iter()
+            .filter(|&&i| gripper.surface()[i as usize].finger == j)
+            .count()
+            .max(1)
+    };
+    let coverage = (0..fingers)
+        .map(|j| counts[j] as Real / per_finger_points(j) as Real)
+        .collect();
+    let rms_distance_m = if pairs.is_empty() {
+        0.0
+    } else {
+        (sq / pairs.len() as Real).sqrt()
+    };
     let contact_width_m = contact_width(gripper, pairs, &pose, width);
     let limit_tol = 1e-6;
     IsfResult {
         scene_from_tool: pose,
         width_m: width,
         contact_width_m,
-        width_at_limit: width <= gripper.d_min_m() + limit_tol || width >= gripper.d_max_m() - limit_tol,
-        fitting_error: if fitting_error.is_finite() { fitting_error } else { Real::MAX },
+        width_at_limit: width <= gripper.d_min_m() + limit_tol
+            || width >= gripper.d_max_m() - limit_tol,
+        fitting_error: if fitting_error.is_finite() {
+            fitting_error
+        } else {
+            Real::MAX
+        },
         rms_distance_m,
         coverage,
         patch_normals,
@@ -599,7 +719,8 @@ fn contact_width(gripper: &Gripper, pairs: &[Pair], pose: &Pose, width: Real) ->
             let s = &gripper.surface()[pr.surface as usize];
             let k = (pose.rotation * s.motion).dot(&pr.nq);
             // Pairs whose normal is nearly across the jaw motion say little about the width.
-            (k > 0.1).then(|| -(finger_point(gripper, pr.surface, pose, width) - pr.q).dot(&pr.nq) / k)
+            (k > 0.1)
+                .then(|| -(finger_point(gripper, pr.surface, pose, width) - pr.q).dot(&pr.nq) / k)
         })
         .collect();
     if needed.is_empty() {
@@ -618,7 +739,9 @@ fn is_antipodal(gripper: &Gripper, patch_normals: &[Vector3], min_angle: Real) -
     let fingers = gripper.fingers();
     for (a, fa) in fingers.iter().enumerate() {
         for (b, fb) in fingers.iter().enumerate().skip(a + 1) {
-            if fa.motion.dot(&jaw) * fb.motion.dot(&jaw) < 0.0 && patch_normals[a].dot(&patch_normals[b]) > cos_max {
+            if fa.motion.dot(&jaw) * fb.motion.dot(&jaw) < 0.0
+                && patch_normals[a].dot(&patch_normals[b]) > cos_max
+            {
                 return false;
             }
         }

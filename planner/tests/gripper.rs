@@ -12,7 +12,10 @@ fn check(name: &str, edit: impl FnOnce(&mut GripperSpec), needle: &str) {
     let mut spec = default_spec();
     edit(&mut spec);
     let err = Gripper::new(spec).expect_err(name);
-    assert!(err.to_string().contains(needle), "{name}: {err} lacks {needle:?}");
+    assert!(
+        err.to_string().contains(needle),
+        "{name}: {err} lacks {needle:?}"
+    );
 }
 
 #[test]
@@ -24,7 +27,11 @@ fn builtins_validate_and_round_trip() {
         assert_eq!(back, g, "{name} does not round-trip");
         for level in 1..4 {
             let (n, m) = (g.pyramid_level(level).len(), g.surface().len() >> level);
-            assert!(n <= m && n * 4 > m, "{name}: level {level} keeps {n} of {}", g.surface().len());
+            assert!(
+                n <= m && n * 4 > m,
+                "{name}: level {level} keeps {n} of {}",
+                g.surface().len()
+            );
         }
     }
     assert!(catalogue::builtin("no-such").is_none());
@@ -40,29 +47,88 @@ fn default_matches_the_paper() {
 
 #[test]
 fn contradictions_name_the_field() {
-    check("d_min > d_max", |s| (s.d_min_m, s.d_max_m) = (0.03, 0.01), "d_min_m");
+    check(
+        "d_min > d_max",
+        |s| (s.d_min_m, s.d_max_m) = (0.03, 0.01),
+        "d_min_m",
+    );
     check("d0 outside", |s| s.d0_m = 0.05, "d0_m");
     check("NaN width", |s| s.d_max_m = f64::NAN, "d_max_m");
     check("non-unit jaw", |s| s.jaw_axis = [2.0, 0.0, 0.0], "jaw_axis");
-    check("non-unit approach", |s| s.approach_axis = [0.0, 0.0, 0.5], "approach_axis");
-    check("parallel axes", |s| s.approach_axis = [1.0, 0.0, 0.0], "perpendicular");
-    check("empty surface", |s| s.fingers[1].surface = SurfaceSpec::default(), "fingers[1].surface");
+    check(
+        "non-unit approach",
+        |s| s.approach_axis = [0.0, 0.0, 0.5],
+        "approach_axis",
+    );
+    check(
+        "parallel axes",
+        |s| s.approach_axis = [1.0, 0.0, 0.0],
+        "perpendicular",
+    );
+    check(
+        "empty surface",
+        |s| s.fingers[1].surface = SurfaceSpec::default(),
+        "fingers[1].surface",
+    );
     check("one finger", |s| s.fingers.truncate(1), "fingers");
-    check("zero coupling", |s| s.fingers[0].coupling = 0.0, "fingers[0].coupling");
-    check("same side", |s| s.fingers[1] = s.fingers[0].clone(), "negative and one with positive");
-    check("normals count", |s| s.fingers[0].surface.normals.pop().map(|_| ()).unwrap_or(()), "fingers[0].surface has");
-    check("normal into finger", |s| s.fingers[1].surface.normals[3] = [1.0, 0.0, 0.0], "fingers[1].surface normal 3 points into the finger");
-    check("non-unit normal", |s| s.fingers[0].surface.normals[0] = [0.5, 0.0, 0.0], "fingers[0].surface.normals[0]");
-    check("NaN point", |s| s.fingers[0].surface.points_m[2][1] = f64::NAN, "fingers[0].surface.points_m[2]");
-    check("flat box", |s| s.palm[0] = BodySpec::Box { center_m: [0.0; 3], half_extents_m: [0.01, 0.0, 0.01] }, "palm[0]");
+    check(
+        "zero coupling",
+        |s| s.fingers[0].coupling = 0.0,
+        "fingers[0].coupling",
+    );
+    check(
+        "same side",
+        |s| s.fingers[1] = s.fingers[0].clone(),
+        "negative and one with positive",
+    );
+    check(
+        "normals count",
+        |s| s.fingers[0].surface.normals.pop().map(|_| ()).unwrap_or(()),
+        "fingers[0].surface has",
+    );
+    check(
+        "normal into finger",
+        |s| s.fingers[1].surface.normals[3] = [1.0, 0.0, 0.0],
+        "fingers[1].surface normal 3 points into the finger",
+    );
+    check(
+        "non-unit normal",
+        |s| s.fingers[0].surface.normals[0] = [0.5, 0.0, 0.0],
+        "fingers[0].surface.normals[0]",
+    );
+    check(
+        "NaN point",
+        |s| s.fingers[0].surface.points_m[2][1] = f64::NAN,
+        "fingers[0].surface.points_m[2]",
+    );
+    check(
+        "flat box",
+        |s| {
+            s.palm[0] = BodySpec::Box {
+                center_m: [0.0; 3],
+                half_extents_m: [0.01, 0.0, 0.01],
+            }
+        },
+        "palm[0]",
+    );
     check(
         "coplanar hull",
-        |s| s.palm.push(BodySpec::Hull { points_m: vec![[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]] }),
+        |s| {
+            s.palm.push(BodySpec::Hull {
+                points_m: vec![[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]],
+            })
+        },
         "palm[1]",
     );
     check(
         "mesh and points",
-        |s| s.fingers[0].surface.mesh = Some(MeshSpec { vertices_m: vec![], triangles: vec![], spacing_m: 0.001 }),
+        |s| {
+            s.fingers[0].surface.mesh = Some(MeshSpec {
+                vertices_m: vec![],
+                triangles: vec![],
+                spacing_m: 0.001,
+            })
+        },
         "not both",
     );
     check("empty name", |s| s.name = " ".into(), "name");
@@ -73,20 +139,35 @@ fn mesh_surfaces_are_sampled_with_outward_normals() {
     let mut spec = default_spec();
     // A 16 x 16 mm square pad at x = +10 mm facing -x, as two triangles.
     let pad = MeshSpec {
-        vertices_m: vec![[0.01, -0.008, -0.008], [0.01, 0.008, -0.008], [0.01, 0.008, 0.008], [0.01, -0.008, 0.008]],
+        vertices_m: vec![
+            [0.01, -0.008, -0.008],
+            [0.01, 0.008, -0.008],
+            [0.01, 0.008, 0.008],
+            [0.01, -0.008, 0.008],
+        ],
         triangles: vec![[0, 2, 1], [0, 3, 2]],
         spacing_m: 0.001,
     };
-    spec.fingers[1].surface = SurfaceSpec { mesh: Some(pad.clone()), ..SurfaceSpec::default() };
+    spec.fingers[1].surface = SurfaceSpec {
+        mesh: Some(pad.clone()),
+        ..SurfaceSpec::default()
+    };
     let g = Gripper::new(spec.clone()).unwrap();
     let right: Vec<_> = g.surface().iter().filter(|s| s.finger == 1).collect();
     assert!(right.len() >= 256, "{} samples", right.len());
-    assert!(right.iter().all(|s| (s.n.x + 1.0).abs() < 1e-9 && s.p.y.abs() <= 0.008 && s.p.z.abs() <= 0.008));
+    assert!(
+        right
+            .iter()
+            .all(|s| (s.n.x + 1.0).abs() < 1e-9 && s.p.y.abs() <= 0.008 && s.p.z.abs() <= 0.008)
+    );
 
     let mut flipped = pad.clone();
     flipped.triangles = vec![[0, 1, 2], [0, 2, 3]];
     spec.fingers[1].surface.mesh = Some(flipped);
-    assert!(matches!(Gripper::new(spec.clone()), Err(GripperError::NormalIntoFinger { finger: 1, .. })));
+    assert!(matches!(
+        Gripper::new(spec.clone()),
+        Err(GripperError::NormalIntoFinger { finger: 1, .. })
+    ));
 
     let mut broken = pad;
     broken.triangles = vec![[0, 1, 9]];
@@ -100,5 +181,8 @@ fn unknown_fields_and_bad_toml_are_errors() {
     let text = catalogue::builtin("flat").unwrap().to_toml().unwrap();
     let err = Gripper::from_toml(&text.replacen("d0_m", "d0_mm", 1)).unwrap_err();
     assert!(matches!(err, GripperError::Parse(_)), "{err}");
-    assert!(matches!(Gripper::from_toml("name = "), Err(GripperError::Parse(_))));
+    assert!(matches!(
+        Gripper::from_toml("name = "),
+        Err(GripperError::Parse(_))
+    ));
 }

@@ -12,7 +12,10 @@ mod common;
 use common::top_down;
 use grasp_planner::math::perturbed;
 use grasp_planner::math::{Pose, Real, Vector3};
-use grasp_planner::{CloudError, Gripper, IsfParams, IsfResult, IsfStart, ObjectSurface, PointCloud, StopReason, catalogue, isf, synthetic};
+use grasp_planner::{
+    CloudError, Gripper, IsfParams, IsfResult, IsfStart, ObjectSurface, PointCloud, StopReason,
+    catalogue, isf, synthetic,
+};
 use nalgebra::Point3;
 use proptest::prelude::*;
 
@@ -27,12 +30,31 @@ fn pin() -> ObjectSurface {
 }
 
 fn run(surface: &ObjectSurface, gripper: &Gripper, start: Pose, width_m: Real) -> IsfResult {
-    isf(surface, gripper, &IsfStart { scene_from_tool: start, width_m }, &IsfParams::default()).unwrap()
+    isf(
+        surface,
+        gripper,
+        &IsfStart {
+            scene_from_tool: start,
+            width_m,
+        },
+        &IsfParams::default(),
+    )
+    .unwrap()
 }
 
 fn assert_finite(r: &IsfResult) {
-    assert!(r.width_m.is_finite() && r.fitting_error.is_finite() && r.rms_distance_m.is_finite(), "{r:?}");
-    assert!(r.scene_from_tool.translation.vector.iter().all(|c| c.is_finite()), "{r:?}");
+    assert!(
+        r.width_m.is_finite() && r.fitting_error.is_finite() && r.rms_distance_m.is_finite(),
+        "{r:?}"
+    );
+    assert!(
+        r.scene_from_tool
+            .translation
+            .vector
+            .iter()
+            .all(|c| c.is_finite()),
+        "{r:?}"
+    );
     assert!(r.coverage.iter().all(|c| c.is_finite()), "{r:?}");
 }
 
@@ -43,20 +65,36 @@ fn check_pin_grasp(r: &IsfResult) -> Result<(), String> {
     let off_axis = (tcp.x * tcp.x + tcp.z * tcp.z).sqrt();
     let tool_y = r.scene_from_tool.rotation * Vector3::y();
     let axis_err = tool_y.dot(&Vector3::y()).abs().min(1.0).acos().to_degrees();
-    let width_err = (r.width_m - 2.0 * PIN_RADIUS_M).abs().max((r.contact_width_m - 2.0 * PIN_RADIUS_M).abs());
+    let width_err = (r.width_m - 2.0 * PIN_RADIUS_M)
+        .abs()
+        .max((r.contact_width_m - 2.0 * PIN_RADIUS_M).abs());
     if !r.stop.is_usable() {
         return Err(format!("stopped with {:?}", r.stop));
     }
     if off_axis > 1e-3 || axis_err > 3.0 || width_err > 5e-4 || tcp.y.abs() > 0.022 {
-        return Err(format!("off axis {:.2} mm, axis error {axis_err:.2} deg, width error {:.2} mm, along axis {:.1} mm", off_axis * 1e3, width_err * 1e3, tcp.y * 1e3));
+        return Err(format!(
+            "off axis {:.2} mm, axis error {axis_err:.2} deg, width error {:.2} mm, along axis {:.1} mm",
+            off_axis * 1e3,
+            width_err * 1e3,
+            tcp.y * 1e3
+        ));
     }
     Ok(())
 }
 
 /// An offset of at most `max_m` and a rotation of at most `max_rad`, from unit-cube samples.
 fn bounded(o: [Real; 3], a: [Real; 3], max_m: Real, max_rad: Real) -> (Vector3, Vector3) {
-    let clip = |v: Vector3, max: Real| if v.norm() > max { v * (max / v.norm()) } else { v };
-    (clip(Vector3::from(o) * max_m, max_m), clip(Vector3::from(a) * max_rad, max_rad))
+    let clip = |v: Vector3, max: Real| {
+        if v.norm() > max {
+            v * (max / v.norm())
+        } else {
+            v
+        }
+    };
+    (
+        clip(Vector3::from(o) * max_m, max_m),
+        clip(Vector3::from(a) * max_rad, max_rad),
+    )
 }
 
 fn unit3() -> impl Strategy<Value = [Real; 3]> {
@@ -129,8 +167,20 @@ fn recovers_pin_lying_on_the_floor() {
     let mut cloud = synthetic::cylinder(PIN_RADIUS_M, 0.06, 0.0005, false);
     cloud.extend(&synthetic::plane(0.05, -PIN_RADIUS_M, 0.0005));
     let surface = ObjectSurface::new(cloud).unwrap();
-    for (k, offset) in [[0.006, 0.0, 0.004], [-0.006, 0.004, 0.003], [0.0, 0.0, 0.008], [0.007, -0.003, -0.002]].iter().enumerate() {
-        let start = perturbed(&top_down([0.0; 3], 0.0), Vector3::from(*offset), Vector3::new(0.1, 0.1, 0.0));
+    for (k, offset) in [
+        [0.006, 0.0, 0.004],
+        [-0.006, 0.004, 0.003],
+        [0.0, 0.0, 0.008],
+        [0.007, -0.003, -0.002],
+    ]
+    .iter()
+    .enumerate()
+    {
+        let start = perturbed(
+            &top_down([0.0; 3], 0.0),
+            Vector3::from(*offset),
+            Vector3::new(0.1, 0.1, 0.0),
+        );
         let r = run(&surface, &g, start, g.d_max_m());
         check_pin_grasp(&r).unwrap_or_else(|e| panic!("start {k}: {e}: {r:?}"));
     }
@@ -141,7 +191,11 @@ fn flat_gripper_recovers_box_width() {
     let g = catalogue::builtin("flat").unwrap();
     let block = ObjectSurface::new(synthetic::cuboid([0.0125, 0.02, 0.02], 0.0005)).unwrap();
     for offset in [[0.004, 0.003, 0.002], [-0.005, -0.002, 0.004]] {
-        let start = perturbed(&top_down([0.0; 3], 0.0), Vector3::from(offset), Vector3::new(0.0, 0.0, 0.15));
+        let start = perturbed(
+            &top_down([0.0; 3], 0.0),
+            Vector3::from(offset),
+            Vector3::new(0.0, 0.0, 0.15),
+        );
         let r = run(&block, &g, start, g.d_max_m());
         assert!(r.stop.is_usable(), "{r:?}");
         assert!((r.width_m - 0.025).abs() < 5e-4, "width {}", r.width_m);
@@ -158,7 +212,12 @@ fn curved_fingers_fit_a_matching_pin_better_than_a_box() {
     let on_box = run(&block, &g, top_down([0.0; 3], 0.0), g.d_max_m());
     let on_pin = run(&pin(), &g, top_down([0.0; 3], 0.0), g.d_max_m());
     assert!(on_box.width_m >= g.d_min_m() && on_box.width_m <= g.d_max_m());
-    assert!(on_pin.fitting_error * 10.0 < on_box.fitting_error, "pin {} box {}", on_pin.fitting_error, on_box.fitting_error);
+    assert!(
+        on_pin.fitting_error * 10.0 < on_box.fitting_error,
+        "pin {} box {}",
+        on_pin.fitting_error,
+        on_box.fitting_error
+    );
 }
 
 #[test]
@@ -167,21 +226,37 @@ fn too_wide_pin_clips_to_the_widest_jaw() {
     let wide = ObjectSurface::new(synthetic::cylinder(0.025, 0.06, 0.0005, true)).unwrap();
     let r = run(&wide, &g, top_down([0.0; 3], 0.0), 0.02);
     assert_finite(&r);
-    assert!((r.width_m - g.d_max_m()).abs() < 1e-9, "width {}", r.width_m);
+    assert!(
+        (r.width_m - g.d_max_m()).abs() < 1e-9,
+        "width {}",
+        r.width_m
+    );
     assert!(r.width_at_limit);
 }
 
 #[test]
 fn far_start_fails_with_a_status() {
-    let r = run(&pin(), &default_gripper(), top_down([0.3, 0.0, 0.0], 0.0), 0.02);
-    assert!(matches!(r.stop, StopReason::TooFewCorrespondences { .. }), "{r:?}");
+    let r = run(
+        &pin(),
+        &default_gripper(),
+        top_down([0.3, 0.0, 0.0], 0.0),
+        0.02,
+    );
+    assert!(
+        matches!(r.stop, StopReason::TooFewCorrespondences { .. }),
+        "{r:?}"
+    );
     assert_finite(&r);
 }
 
 #[test]
 fn same_input_same_result() {
     let g = default_gripper();
-    let start = perturbed(&top_down([0.0; 3], 0.0), Vector3::new(0.004, -0.002, 0.003), Vector3::new(0.1, -0.05, 0.2));
+    let start = perturbed(
+        &top_down([0.0; 3], 0.0),
+        Vector3::new(0.004, -0.002, 0.003),
+        Vector3::new(0.1, -0.05, 0.2),
+    );
     let a = run(&pin(), &g, start, 0.025);
     let b = run(&pin(), &g, start, 0.025);
     assert_eq!(a, b);
@@ -189,9 +264,15 @@ fn same_input_same_result() {
 
 #[test]
 fn bad_clouds_are_errors() {
-    assert_eq!(ObjectSurface::new(PointCloud::default()).unwrap_err(), CloudError::Empty);
+    assert_eq!(
+        ObjectSurface::new(PointCloud::default()).unwrap_err(),
+        CloudError::Empty
+    );
     let bare = PointCloud::new(vec![Point3::origin(), Point3::new(0.01, 0.0, 0.0)]).unwrap();
-    assert_eq!(ObjectSurface::new(bare).unwrap_err(), CloudError::MissingNormals);
+    assert_eq!(
+        ObjectSurface::new(bare).unwrap_err(),
+        CloudError::MissingNormals
+    );
     assert!(matches!(
         PointCloud::new(vec![Point3::origin(), Point3::new(f32::NAN, 0.0, 0.0)]),
         Err(CloudError::NonFinitePoint { index: 1, .. })
@@ -202,18 +283,45 @@ fn bad_clouds_are_errors() {
 fn bad_parameters_and_starts_are_errors() {
     let g = default_gripper();
     let surface = pin();
-    let start = IsfStart { scene_from_tool: top_down([0.0; 3], 0.0), width_m: 0.02 };
+    let start = IsfStart {
+        scene_from_tool: top_down([0.0; 3], 0.0),
+        width_m: 0.02,
+    };
     let cases: Vec<IsfParams> = vec![
-        IsfParams { levels: 0, ..IsfParams::default() },
-        IsfParams { levels: 9, ..IsfParams::default() },
-        IsfParams { max_iterations: 0, ..IsfParams::default() },
-        IsfParams { epsilon: Real::NAN, ..IsfParams::default() },
-        IsfParams { distance_gate_m: -1.0, ..IsfParams::default() },
-        IsfParams { min_normal_angle_rad: 4.0, ..IsfParams::default() },
+        IsfParams {
+            levels: 0,
+            ..IsfParams::default()
+        },
+        IsfParams {
+            levels: 9,
+            ..IsfParams::default()
+        },
+        IsfParams {
+            max_iterations: 0,
+            ..IsfParams::default()
+        },
+        IsfParams {
+            epsilon: Real::NAN,
+            ..IsfParams::default()
+        },
+        IsfParams {
+            distance_gate_m: -1.0,
+            ..IsfParams::default()
+        },
+        IsfParams {
+            min_normal_angle_rad: 4.0,
+            ..IsfParams::default()
+        },
     ];
     for params in cases {
-        assert!(isf(&surface, &g, &start, &params).is_err(), "{params:?} accepted");
+        assert!(
+            isf(&surface, &g, &start, &params).is_err(),
+            "{params:?} accepted"
+        );
     }
-    let nan_start = IsfStart { width_m: Real::NAN, ..start };
+    let nan_start = IsfStart {
+        width_m: Real::NAN,
+        ..start
+    };
     assert!(isf(&surface, &g, &nan_start, &IsfParams::default()).is_err());
 }

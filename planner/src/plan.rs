@@ -1,0 +1,779 @@
+//! Grasp planning: baseline-ISF with guided sampling (Fan et al., Sec. III-A), collision and
+//! reachability checks, and a ranking that predicts lift success, not only surface fit.
+//!
+//! [`plan`] is a pure function of its inputs: no I/O, no global state, randomness from the
+//! request's seed. It reads the monotonic clock only to honour the time budget and to report
+//! stage times; with the run budget binding, the same seed gives the same grasps.
+//!
+//! **Guided sampling.** The region of interest is split into `K` clusters by k-means; each
+//! cluster is an arm of a bandit. A run at arm `k` starts ISF at the cluster's medoid (first
+//! pull) or at a random member point (later pulls), with the TCP half the reference width
+//! below that surface point along the approach, the approach tilted at random within half the
+//! allowed cone, and a random roll. Each run's regret is
+//!
+//! `regret = 1.0` (fit failed) `| 0.8` (collision) `| 0.6` (unreachable) `| 0.5·(1 − score)`
+//! (accepted, `score` below),
+//!
+//! and the next arm minimises the lower confidence bound
+//! `mean_regret_k − c·√(2·ln(n + 1) / n_k)` (`c` = 0.3, unvisited arms first): arms with low
+//! regret are pulled more, a high-regret arm's weight falls, and the bound keeps exploring.
+//!
+//! **Score** (each part in `[0, 1]`, higher is better):
+//! `0.30·fit + 0.20·coverage + 0.15·antipodality + 0.20·centring + 0.15·clearance`, where
+//! `fit = exp(−rms / 1 mm)` (point-to-plane RMS of the contact pairs), `coverage` = the smaller
+//! finger's contact coverage, `antipodality = (1 − n₁·n₂)/2` of the two patches' mean normals,
+//! `centring = exp(−(d / 15 mm)²)` with `d` the distance, across the approach axis, from the
+//! TCP to the centroid of the local part segment (points connected to the contacts, within
+//! 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance from the open gripper's
+//! bodies to the nearest point outside that segment. Near-identical grasps (TCPs within 5 mm
+//! and orientations within 20°, a parallel jaw's 180° roll counting as the same) are
+//! suppressed, keeping the better.
+
+use std::time::Instant;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+
+use crate::cloud::Aabb;
+use crate::collision::{BinSpec, GripperGeometry, Hit};
+use crate::gripper::Gripper;
+use crate::isf::{IsfParams, IsfResult, IsfStart, ObjectSurface, isf};
+use crate::kmeans::kmeans;
+use crate::math::{Point3, Pose, Real, Rotation, Vector3, pose_from_axes};
+use crate::reach::{RobotModel, approach_within};
+
+/// Which explorer chooses where ISF starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Mode {
+    /// k-means clusters and the bandit (the paper's baseline-ISF).
+    #[default]
+    Baseline,
+    /// The learned region proposer (RCNN-ISF).
+    Learned,
+}
+
+/// Allowed approach directions.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ApproachConstraint {
+    /// Preferred approach direction, scene frame (unit): `(0, 0, −1)` is straight down.
+    pub direction: Vector3,
+    /// Largest angle between the tool's approach axis and `direction`, radians.
+    pub max_tilt_rad: Real,
+}
+
+impl Default for ApproachConstraint {
+    fn default() -> Self {
+        Self {
+            direction: -Vector3::z(),
+            max_tilt_rad: 45f64.to_radians(),
+        }
+    }
+}
+
+/// What to plan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanRequest {
+    /// Region of interest, scene frame; `None` = the whole cloud.
+    pub region: Option<Aabb>,
+    /// Grasps wanted (N ≥ 1); planning stops once this many distinct grasps are found.
+    pub max_grasps: usize,
+    /// Time budget, seconds; `None` = none.
+    pub time_budget_s: Option<Real>,
+    /// Run budget: at most this many ISF runs.
+    pub max_isf_runs: usize,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Allowed approach directions.
+    pub approach: ApproachConstraint,
+    /// The bin, if declared: its walls and floor are obstacles.
+    pub bin: Option<BinSpec>,
+    /// The TCP must lie inside this box, if given.
+    pub workspace: Option<Aabb>,
+    /// The robot that must reach the grasp and pre-grasp, if given.
+    pub robot: Option<RobotModel>,
+    /// The explorer.
+    pub mode: Mode,
+    /// `K`, the number of k-means clusters.
+    pub clusters: usize,
+    /// Distance of the pre-grasp pose back along the approach axis, metres.
+    pub pregrasp_offset_m: Real,
+    /// ISF settings.
+    pub isf: IsfParams,
+}
+
+impl Default for PlanRequest {
+    fn default() -> Self {
+        Self {
+            region: None,
+            max_grasps: 10,
+            time_budget_s: None,
+            max_isf_runs: 300,
+            seed: 0,
+            approach: ApproachConstraint::default(),
+            bin: None,
+            workspace: None,
+            robot: None,
+            mode: Mode::Baseline,
+            clusters: 6,
+            pregrasp_offset_m: 0.05,
+            isf: IsfParams::default(),
+        }
+    }
+}
+
+/// The parts of a grasp's score, each in `[0, 1]`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ScoreParts {
+    /// Surface fit, `exp(−rms / 1 mm)`.
+    pub fit: Real,
+    /// The smaller finger's contact coverage.
+    pub coverage: Real,
+    /// How directly the two contact patches oppose.
+    pub antipodality: Real,
+    /// How close the TCP is to the local part's centroid, across the approach.
+    pub centring: Real,
+    /// Free space around the open gripper.
+    pub clearance: Real,
+}
+
+impl ScoreParts {
+    /// The weighted score.
+    #[must_use]
+    pub fn total(&self) -> Real {
+        0.30 * self.fit
+            + 0.20 * self.coverage
+            + 0.15 * self.antipodality
+            + 0.20 * self.centring
+            + 0.15 * self.clearance
+    }
+}
+
+/// One planned grasp.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Grasp {
+    /// Tool pose at the grasp.
+    pub scene_from_tool: Pose,
+    /// Tool pose before the final approach (back along the approach axis).
+    pub pregrasp: Pose,
+    /// Jaw width at which the fingers touch the part, metres.
+    pub width_m: Real,
+    /// Jaw width for the approach, metres.
+    pub open_width_m: Real,
+    /// ISF fitting error.
+    pub fitting_error: Real,
+    /// Score, higher is better.
+    pub score: Real,
+    /// Its parts.
+    pub score_parts: ScoreParts,
+    /// Per-finger contact coverage.
+    pub coverage: Vec<Real>,
+    /// The cluster (bandit arm) the run started from.
+    pub cluster: usize,
+}
+
+/// Why planning stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PlanStop {
+    /// `max_grasps` distinct grasps were found.
+    GraspsFound,
+    /// The time budget ran out.
+    TimeBudget,
+    /// The run budget ran out.
+    RunBudget,
+    /// The caller asked to stop.
+    Cancelled,
+}
+
+/// What planning did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanStats {
+    /// ISF runs made.
+    pub isf_runs: usize,
+    /// ISF iterations over all runs and levels.
+    pub isf_iterations: usize,
+    /// Runs whose fit failed (no grasp, poor fit, part wider than the jaw).
+    pub fit_failures: usize,
+    /// Candidates rejected for collision with the cloud or the bin.
+    pub collision_rejections: usize,
+    /// Candidates rejected as outside the approach cone, the workspace or the robot's reach.
+    pub reach_rejections: usize,
+    /// Accepted candidates suppressed as near-duplicates.
+    pub duplicates: usize,
+    /// Seconds until the first accepted grasp.
+    pub time_to_first_s: Option<Real>,
+    /// Seconds in all.
+    pub elapsed_s: Real,
+    /// Seconds spent clustering.
+    pub clustering_s: Real,
+    /// Seconds spent in ISF runs and checks (wall time; runs go in parallel).
+    pub search_s: Real,
+    /// Why it stopped.
+    pub stop: PlanStop,
+}
+
+/// Ranked grasps, best first, and statistics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlanResult {
+    /// The grasps, best first.
+    pub grasps: Vec<Grasp>,
+    /// What planning did.
+    pub stats: PlanStats,
+}
+
+/// A request that cannot be planned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    /// No cloud point lies in the region of interest (after removing bin surfaces).
+    #[error("the region of interest contains no points of the cloud")]
+    EmptyRegion,
+    /// `max_grasps` is zero.
+    #[error("max_grasps must be at least 1")]
+    NoGraspsRequested,
+    /// A setting is out of range.
+    #[error("{name} = {value} is invalid: {why}")]
+    InvalidParameter {
+        /// Field name.
+        name: &'static str,
+        /// The value given.
+        value: Real,
+        /// The valid range.
+        why: &'static str,
+    },
+    /// Settings that cannot hold together.
+    #[error("contradictory request: {0}")]
+    Contradiction(String),
+    /// The learned explorer is not available.
+    #[error(
+        "mode 'learned' needs a trained explorer model, and none is available; use mode 'baseline'"
+    )]
+    LearnedUnavailable,
+    /// ISF settings are invalid.
+    #[error("invalid ISF settings: {0}")]
+    Isf(#[from] crate::isf::IsfError),
+}
+
+/// Plans grasps. See the module docs.
+pub fn plan(
+    surface: &ObjectSurface,
+    gripper: &Gripper,
+    request: &PlanRequest,
+) -> Result<PlanResult, PlanError> {
+    plan_streaming(surface, gripper, request, &mut |_| true)
+}
+
+/// Plans grasps, calling `on_grasp` for each distinct grasp as it is accepted (anytime use);
+/// `on_grasp` returning false stops planning (the caller went away).
+pub fn plan_streaming(
+    surface: &ObjectSurface,
+    gripper: &Gripper,
+    request: &PlanRequest,
+    on_grasp: &mut dyn FnMut(&Grasp) -> bool,
+) -> Result<PlanResult, PlanError> {
+    let t0 = Instant::now();
+    validate(request, gripper)?;
+    let cloud = surface.cloud();
+    let points = cloud.points();
+
+    // Region of interest, without the declared bin's floor and walls (nothing to grasp there).
+    let region: Vec<usize> = (0..points.len())
+        .filter(|&i| {
+            request
+                .region
+                .as_ref()
+                .is_none_or(|r| r.contains(&points[i]))
+        })
+        .filter(|&i| {
+            request
+                .bin
+                .as_ref()
+                .is_none_or(|b| !near_bin_surface(b, &points[i]))
+        })
+        .collect();
+    if region.is_empty() {
+        return Err(PlanError::EmptyRegion);
+    }
+
+    // Baseline initialisation: k-means over (a thinned copy of) the region.
+    let mut rng = ChaCha8Rng::seed_from_u64(request.seed);
+    let stride = region.len().div_ceil(4000).max(1);
+    let thinned: Vec<usize> = region.iter().copied().step_by(stride).collect();
+    let thinned_points: Vec<nalgebra::Point3<f32>> = thinned.iter().map(|&i| points[i]).collect();
+    let clusters = kmeans(&thinned_points, request.clusters, 30, &mut rng);
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); clusters.centres.len()];
+    for (k, &label) in clusters.labels.iter().enumerate() {
+        members[label].push(thinned[k]);
+    }
+    let medoids: Vec<usize> = clusters
+        .centres
+        .iter()
+        .zip(&members)
+        .map(|(c, m)| {
+            *m.iter()
+                .min_by(|&&a, &&b| dist2(&points[a], c).total_cmp(&dist2(&points[b], c)))
+                .unwrap_or(&thinned[0])
+        })
+        .collect();
+    let clustering_s = t0.elapsed().as_secs_f64();
+
+    let geometry = GripperGeometry::new(gripper);
+    let context = Context {
+        surface,
+        gripper,
+        request,
+        geometry: &geometry,
+    };
+    let mut arms = vec![Arm::default(); medoids.len()];
+    let mut accepted: Vec<Grasp> = Vec::new();
+    let mut stats = PlanStats {
+        isf_runs: 0,
+        isf_iterations: 0,
+        fit_failures: 0,
+        collision_rejections: 0,
+        reach_rejections: 0,
+        duplicates: 0,
+        time_to_first_s: None,
+        elapsed_s: 0.0,
+        clustering_s,
+        search_s: 0.0,
+        stop: PlanStop::RunBudget,
+    };
+    let batch = 2 * rayon::current_num_threads().max(1);
+    let search_start = Instant::now();
+
+    'search: loop {
+        if accepted.len() >= request.max_grasps {
+            stats.stop = PlanStop::GraspsFound;
+            break;
+        }
+        if stats.isf_runs >= request.max_isf_runs {
+            stats.stop = PlanStop::RunBudget;
+            break;
+        }
+        if request
+            .time_budget_s
+            .is_some_and(|b| t0.elapsed().as_secs_f64() >= b)
+        {
+            stats.stop = PlanStop::TimeBudget;
+            break;
+        }
+        // Guided sampling: choose the arms of this batch (virtual pulls keep a batch spread).
+        let count = batch.min(request.max_isf_runs - stats.isf_runs);
+        let mut starts = Vec::with_capacity(count);
+        let mut virtual_pulls = vec![0usize; arms.len()];
+        for _ in 0..count {
+            let k = choose_arm(&arms, &virtual_pulls);
+            let anchor = if arms[k].pulls + virtual_pulls[k] == 0 {
+                medoids[k]
+            } else {
+                members[k][rng.random_range(0..members[k].len())]
+            };
+            virtual_pulls[k] += 1;
+            starts.push((k, start_pose(gripper, request, &points[anchor], &mut rng)));
+        }
+        // ISF and the checks, in parallel; results are consumed in order (deterministic).
+        let outcomes: Vec<(usize, Outcome, usize)> = starts
+            .par_iter()
+            .map(|(k, start)| {
+                let (outcome, iterations) = context.evaluate(start, *k);
+                (*k, outcome, iterations)
+            })
+            .collect();
+        for (k, outcome, iterations) in outcomes {
+            stats.isf_runs += 1;
+            stats.isf_iterations += iterations;
+            let regret = match &outcome {
+                Outcome::FitFailed => {
+                    stats.fit_failures += 1;
+                    1.0
+                }
+                Outcome::Collision => {
+                    stats.collision_rejections += 1;
+                    0.8
+                }
+                Outcome::Unreachable => {
+                    stats.reach_rejections += 1;
+                    0.6
+                }
+                Outcome::Accepted(g) => 0.5 * (1.0 - g.score),
+            };
+            arms[k].pulls += 1;
+            arms[k].regret_sum += regret;
+            if let Outcome::Accepted(grasp) = outcome {
+                match accepted.iter().position(|a| same_grasp(a, &grasp)) {
+                    Some(i) => {
+                        stats.duplicates += 1;
+                        if grasp.score > accepted[i].score {
+                            accepted[i] = *grasp;
+                        }
+                    }
+                    None => {
+                        stats
+                            .time_to_first_s
+                            .get_or_insert(t0.elapsed().as_secs_f64());
+                        let keep_going = on_grasp(&grasp);
+                        accepted.push(*grasp);
+                        if !keep_going {
+                            stats.stop = PlanStop::Cancelled;
+                            break 'search;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    stats.search_s = search_start.elapsed().as_secs_f64();
+
+    // Ranking: best score first (ties broken by the order found).
+    accepted.sort_by(|a, b| b.score.total_cmp(&a.score));
+    accepted.truncate(request.max_grasps);
+    stats.elapsed_s = t0.elapsed().as_secs_f64();
+    Ok(PlanResult {
+        grasps: accepted,
+        stats,
+    })
+}
+
+fn validate(r: &PlanRequest, gripper: &Gripper) -> Result<(), PlanError> {
+    let bad = |name, value: Real, why| Err(PlanError::InvalidParameter { name, value, why });
+    if r.max_grasps == 0 {
+        return Err(PlanError::NoGraspsRequested);
+    }
+    if r.mode == Mode::Learned {
+        return Err(PlanError::LearnedUnavailable);
+    }
+    if r.max_isf_runs == 0 {
+        return bad("max_isf_runs", 0.0, "must be at least 1");
+    }
+    if r.clusters == 0 {
+        return bad("clusters", 0.0, "must be at least 1");
+    }
+    if let Some(b) = r.time_budget_s {
+        if !(b.is_finite() && b > 0.0) {
+            return bad("time_budget_s", b, "must be a positive number of seconds");
+        }
+    }
+    if !(r.pregrasp_offset_m.is_finite() && r.pregrasp_offset_m >= 0.0) {
+        return bad(
+            "pregrasp_offset_m",
+            r.pregrasp_offset_m,
+            "must be zero or positive",
+        );
+    }
+    let n = r.approach.direction.norm();
+    if !(n.is_finite() && (n - 1.0).abs() < 1e-6) {
+        return bad("approach.direction", n, "must be a unit vector");
+    }
+    if !(r.approach.max_tilt_rad.is_finite()
+        && (0.0..=std::f64::consts::PI).contains(&r.approach.max_tilt_rad))
+    {
+        return bad(
+            "approach.max_tilt_rad",
+            r.approach.max_tilt_rad,
+            "must be between 0 and pi",
+        );
+    }
+    if let Some(region) = &r.region {
+        if !region.is_valid() {
+            return Err(PlanError::Contradiction(
+                "region: min must be below max on every axis".into(),
+            ));
+        }
+    }
+    if let Some(ws) = &r.workspace {
+        if !ws.is_valid() {
+            return Err(PlanError::Contradiction(
+                "workspace: min must be below max on every axis".into(),
+            ));
+        }
+        if let Some(region) = &r.region {
+            if (0..3).any(|k| region.max[k] < ws.min[k] || region.min[k] > ws.max[k]) {
+                return Err(PlanError::Contradiction(
+                    "the region of interest lies entirely outside the workspace".into(),
+                ));
+            }
+        }
+    }
+    if let Some(bin) = &r.bin {
+        if !bin.is_valid() {
+            return Err(PlanError::Contradiction(
+                "bin: inner_min_m must be below inner_max_m and the wall thickness positive".into(),
+            ));
+        }
+        // Approaching from below the floor can never be collision-free.
+        if r.approach.direction.z > (r.approach.max_tilt_rad).cos() {
+            return Err(PlanError::Contradiction(
+                "every allowed approach direction points up, through the bin floor".into(),
+            ));
+        }
+    }
+    let _ = gripper;
+    Ok(())
+}
+
+/// Points within 4 mm of the declared bin's floor or walls (inside the bin).
+fn near_bin_surface(bin: &BinSpec, p: &nalgebra::Point3<f32>) -> bool {
+    const MARGIN_M: Real = 0.004;
+    let (x, y, z) = (Real::from(p.x), Real::from(p.y), Real::from(p.z));
+    z < bin.inner_min_m[2] + MARGIN_M
+        || x < bin.inner_min_m[0] + MARGIN_M
+        || x > bin.inner_max_m[0] - MARGIN_M
+        || y < bin.inner_min_m[1] + MARGIN_M
+        || y > bin.inner_max_m[1] - MARGIN_M
+}
+
+fn dist2(p: &nalgebra::Point3<f32>, c: &Point3) -> Real {
+    (p.cast::<f64>() - c).norm_squared()
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct Arm {
+    pulls: usize,
+    regret_sum: Real,
+}
+
+/// The arm with the lowest lower confidence bound on its mean regret; unvisited arms first.
+fn choose_arm(arms: &[Arm], virtual_pulls: &[usize]) -> usize {
+    const EXPLORATION: Real = 0.3;
+    let total: usize =
+        arms.iter().map(|a| a.pulls).sum::<usize>() + virtual_pulls.iter().sum::<usize>();
+    let mut best = (0, Real::INFINITY);
+    for (k, a) in arms.iter().enumerate() {
+        let n = a.pulls + virtual_pulls[k];
+        let bound = if n == 0 {
+            Real::NEG_INFINITY
+        } else {
+            // Virtual pulls count as average outcomes of the arm (or neutral 0.5 if unvisited).
+            let mean = if a.pulls == 0 {
+                0.5
+            } else {
+                a.regret_sum / a.pulls as Real
+            };
+            mean - EXPLORATION * (2.0 * ((total + 1) as Real).ln() / n as Real).sqrt()
+        };
+        if bound < best.1 {
+            best = (k, bound);
+        }
+    }
+    best.0
+}
+
+/// An ISF start at `anchor`: approach tilted at random within half the cone, random roll, the
+/// TCP half the reference width below the surface point, the jaw open.
+fn start_pose(
+    gripper: &Gripper,
+    request: &PlanRequest,
+    anchor: &nalgebra::Point3<f32>,
+    rng: &mut impl Rng,
+) -> IsfStart {
+    let dir = request.approach.direction;
+    let tilt = rng.random_range(0.0..=0.5 * request.approach.max_tilt_rad);
+    let azimuth = rng.random_range(0.0..std::f64::consts::TAU);
+    let ortho = any_perpendicular(&dir);
+    let tilt_axis = Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(dir), azimuth) * ortho;
+    let approach = Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(tilt_axis), tilt) * dir;
+    let roll = rng.random_range(0.0..std::f64::consts::PI);
+    let jaw = Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), roll)
+        * any_perpendicular(&approach);
+    let tcp = anchor.cast::<f64>() + approach * (0.5 * gripper.d0_m());
+    // Aligning the tool's own approach and jaw axes with these directions.
+    let frame = pose_from_axes(tcp, approach, jaw)
+        .unwrap_or_else(|| Pose::translation(tcp.x, tcp.y, tcp.z));
+    let tool_axes = pose_from_axes(
+        Point3::origin(),
+        gripper.approach_axis(),
+        gripper.jaw_axis(),
+    )
+    .unwrap_or_else(Pose::identity);
+    IsfStart {
+        scene_from_tool: frame * tool_axes.inverse(),
+        width_m: gripper.d_max_m(),
+    }
+}
+
+fn any_perpendicular(v: &Vector3) -> Vector3 {
+    let other = if v.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    v.cross(&other).normalize()
+}
+
+/// Two grasps are the same when their TCPs are within 5 mm and their orientations within
+/// 20°, a parallel jaw's half-turn about the approach axis included.
+fn same_grasp(a: &Grasp, b: &Grasp) -> bool {
+    const DISTANCE_M: Real = 0.005;
+    const ANGLE_RAD: Real = 20.0 * std::f64::consts::PI / 180.0;
+    if (a.scene_from_tool.translation.vector - b.scene_from_tool.translation.vector).norm()
+        > DISTANCE_M
+    {
+        return false;
+    }
+    let (ra, rb) = (a.scene_from_tool.rotation, b.scene_from_tool.rotation);
+    let flipped = rb * Rotation::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
+    ra.angle_to(&rb) < ANGLE_RAD || ra.angle_to(&flipped) < ANGLE_RAD
+}
+
+enum Outcome {
+    FitFailed,
+    Collision,
+    Unreachable,
+    Accepted(Box<Grasp>),
+}
+
+struct Context<'a> {
+    surface: &'a ObjectSurface,
+    gripper: &'a Gripper,
+    request: &'a PlanRequest,
+    geometry: &'a GripperGeometry,
+}
+
+/// Quality gates of a fit before it is checked further.
+const MAX_RMS_M: Real = 0.0015;
+const MIN_COVERAGE: Real = 0.15;
+/// How far each finger opens beyond contact for the approach, metres.
+const OPEN_MARGIN_M: Real = 0.004;
+/// Cloud points tolerated inside a body (sensor noise at the contacts).
+const MAX_POINTS_IN_COLLISION: usize = 3;
+
+impl Context<'_> {
+    /// One ISF run and the checks of its result.
+    fn evaluate(&self, start: &IsfStart, cluster: usize) -> (Outcome, usize) {
+        let (g, r) = (self.gripper, self.request);
+        let Ok(fit) = isf(self.surface, g, start, &r.isf) else {
+            return (Outcome::FitFailed, 0);
+        };
+        let iterations = fit.iterations_per_level.iter().sum();
+        (self.check(&fit, cluster), iterations)
+    }
+
+    fn check(&self, fit: &IsfResult, cluster: usize) -> Outcome {
+        let (g, r) = (self.gripper, self.request);
+        let min_cov = fit.coverage.iter().copied().fold(Real::INFINITY, Real::min);
+        if !fit.stop.is_usable() || fit.rms_distance_m > MAX_RMS_M || min_cov < MIN_COVERAGE {
+            return Outcome::FitFailed;
+        }
+        // The part is wider than the jaw opens: the fingers would land on it.
+        if fit.contact_width_m >= g.d_max_m() - 1e-6 {
+            return Outcome::FitFailed;
+        }
+        let pose = fit.scene_from_tool;
+        let approach = pose.rotation * g.approach_axis();
+        let pregrasp = nalgebra::Translation3::from(-approach * r.pregrasp_offset_m) * pose;
+        // Reachability: approach cone, workspace, robot.
+        if !approach_within(
+            &pose,
+            &g.approach_axis(),
+            &r.approach.direction,
+            r.approach.max_tilt_rad,
+        ) {
+            return Outcome::Unreachable;
+        }
+        if let Some(ws) = &r.workspace {
+            let t = pose.translation.vector.cast::<f32>();
+            if !ws.contains(&nalgebra::Point3::from(t)) {
+                return Outcome::Unreachable;
+            }
+        }
+        if let Some(robot) = &r.robot {
+            if robot.inverse(&pose).is_empty() || robot.inverse(&pregrasp).is_empty() {
+                return Outcome::Unreachable;
+            }
+        }
+        // Collision along the whole pick.
+        let open = (fit.contact_width_m + 2.0 * OPEN_MARGIN_M).min(g.d_max_m());
+        let cloud = self.surface.cloud().points();
+        let index = self.surface.index();
+        if let Err(hit) = self.geometry.check_pick(
+            &pose,
+            open,
+            fit.contact_width_m,
+            r.pregrasp_offset_m,
+            cloud,
+            index,
+            r.bin.as_ref(),
+            MAX_POINTS_IN_COLLISION,
+        ) {
+            let _: Hit = hit;
+            return Outcome::Collision;
+        }
+        // Stability terms.
+        let segment = local_segment(self.surface, fit, r.bin.as_ref());
+        let tcp = Point3::from(pose.translation.vector);
+        let centring = segment.centroid.map_or(0.0, |c| {
+            let d = c - tcp;
+            let across = d - approach * d.dot(&approach);
+            (-(across.norm() / 0.015).powi(2)).exp()
+        });
+        let clearance =
+            self.geometry
+                .clearance_m(&pose, open, cloud, index, &segment.members, 0.010)
+                / 0.010;
+        let antipodality = match fit.patch_normals.as_slice() {
+            [a, b] => (1.0 - a.dot(b)) / 2.0,
+            _ => Real::from(u8::from(fit.antipodal)),
+        };
+        let parts = ScoreParts {
+            fit: (-fit.rms_distance_m / 0.001).exp(),
+            coverage: min_cov.min(1.0),
+            antipodality: antipodality.clamp(0.0, 1.0),
+            centring,
+            clearance: clearance.clamp(0.0, 1.0),
+        };
+        Outcome::Accepted(Box::new(Grasp {
+            scene_from_tool: pose,
+            pregrasp,
+            width_m: fit.contact_width_m,
+            open_width_m: open,
+            fitting_error: fit.fitting_error,
+            score: parts.total(),
+            score_parts: parts,
+            coverage: fit.coverage.clone(),
+            cluster,
+        }))
+    }
+}
+
+struct Segment {
+    /// Per cloud point, whether it belongs to the segment.
+    members: Vec<bool>,
+    centroid: Option<Point3>,
+}
+
+/// The local part: cloud points connected (3 mm steps) to the contact points, within 50 mm of
+/// the TCP, without the declared bin's surfaces.
+fn local_segment(surface: &ObjectSurface, fit: &IsfResult, bin: Option<&BinSpec>) -> Segment {
+    const STEP_M: f32 = 0.003;
+    const RADIUS_M: f32 = 0.05;
+    let points = surface.cloud().points();
+    let index = surface.index();
+    let tcp = fit.scene_from_tool.translation.vector.cast::<f32>();
+    let mut members = vec![false; points.len()];
+    let mut queue: Vec<usize> = index.within(
+        &nalgebra::Point3::from(tcp),
+        0.5 * fit.contact_width_m as f32 + STEP_M,
+    );
+    queue.retain(|&i| bin.is_none_or(|b| !near_bin_surface(b, &points[i])));
+    for &i in &queue {
+        members[i] = true;
+    }
+    let (mut sum, mut count) = (Vector3::zeros(), 0usize);
+    while let Some(i) = queue.pop() {
+        sum += points[i].coords.cast::<f64>();
+        count += 1;
+        for j in index.within(&points[i], STEP_M) {
+            if !members[j]
+                && (points[j].coords - tcp).norm() <= RADIUS_M
+                && bin.is_none_or(|b| !near_bin_surface(b, &points[j]))
+            {
+                members[j] = true;
+                queue.push(j);
+            }
+        }
+    }
+    Segment {
+        members,
+        centroid: (count > 0).then(|| Point3::from(sum / count as Real)),
+    }
+}

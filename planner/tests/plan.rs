@@ -1,0 +1,370 @@
+//! The planning pipeline on synthetic scenes: grasps found, collisions and reach enforced,
+//! bad requests refused, determinism.
+
+mod common;
+
+use common::top_down;
+use grasp_planner::collision::{GripperGeometry, Hit};
+use grasp_planner::math::{Point3, Pose, Real, Vector3};
+use grasp_planner::reach::RobotModel;
+use grasp_planner::{
+    Aabb, ApproachConstraint, BinSpec, Mode, ObjectSurface, PlanError, PlanRequest, PlanStop,
+    PointCloud, catalogue, plan, synthetic,
+};
+
+/// A bin 30 × 20 cm inside, 10 cm deep, floor at z = 0.
+fn bin() -> BinSpec {
+    BinSpec {
+        inner_min_m: [-0.15, -0.10, 0.0],
+        inner_max_m: [0.15, 0.10, 0.10],
+        wall_thickness_m: 0.01,
+    }
+}
+
+/// Only the part of a cloud a camera above would see (normals with a +z component).
+fn seen_from_above(cloud: &PointCloud) -> PointCloud {
+    let normals = cloud.normals().unwrap();
+    let keep: Vec<usize> = (0..cloud.len()).filter(|&i| normals[i].z > -0.2).collect();
+    cloud.select(&keep)
+}
+
+/// A 20 mm pin lying along `y` at `(x, y)` on the floor.
+fn pin_at(x: Real, y: Real, length_m: Real) -> PointCloud {
+    let pin = synthetic::cylinder(0.010, length_m, 0.001, true);
+    synthetic::transformed(&seen_from_above(&pin), &Pose::translation(x, y, 0.010))
+}
+
+fn floor() -> PointCloud {
+    let mut f = synthetic::plane(0.15, 0.0, 0.002);
+    let keep: Vec<usize> = (0..f.len())
+        .filter(|&i| f.points()[i].y.abs() <= 0.10)
+        .collect();
+    f = f.select(&keep);
+    f
+}
+
+fn scene(parts: &[PointCloud]) -> ObjectSurface {
+    let mut cloud = floor();
+    for p in parts {
+        cloud.extend(p);
+    }
+    ObjectSurface::new(cloud).unwrap()
+}
+
+fn request() -> PlanRequest {
+    PlanRequest {
+        bin: Some(bin()),
+        seed: 7,
+        ..PlanRequest::default()
+    }
+}
+
+#[test]
+fn single_pin_yields_ten_distinct_grasps() {
+    let surface = scene(&[pin_at(0.0, 0.0, 0.08)]);
+    let g = catalogue::builtin("default").unwrap();
+    let result = plan(&surface, &g, &request()).unwrap();
+    assert!(
+        result.grasps.len() >= 10,
+        "{} grasps, stats {:?}",
+        result.grasps.len(),
+        result.stats
+    );
+    assert_eq!(result.stats.stop, PlanStop::GraspsFound);
+    for (i, grasp) in result.grasps.iter().enumerate() {
+        let tcp = grasp.scene_from_tool.translation.vector;
+        // On the pin: TCP near its axis (x = 0, z = 10 mm), within its length.
+        assert!(
+            tcp.x.abs() < 0.003 && (tcp.z - 0.010).abs() < 0.003 && tcp.y.abs() < 0.04,
+            "grasp {i} at {tcp:?}"
+        );
+        assert!(
+            (grasp.width_m - 0.020).abs() < 0.0015,
+            "grasp {i} width {}",
+            grasp.width_m
+        );
+        let approach = grasp.scene_from_tool.rotation * Vector3::z();
+        assert!(approach.dot(&-Vector3::z()) >= 45f64.to_radians().cos() - 1e-9);
+        if i > 0 {
+            assert!(grasp.score <= result.grasps[i - 1].score, "not ranked");
+        }
+    }
+}
+
+#[test]
+fn same_seed_same_grasps() {
+    let surface = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.06, 0.02, 0.06)]);
+    let g = catalogue::builtin("default").unwrap();
+    let r = PlanRequest {
+        max_isf_runs: 40,
+        max_grasps: 100,
+        ..request()
+    };
+    let a = plan(&surface, &g, &r).unwrap();
+    let b = plan(&surface, &g, &r).unwrap();
+    assert_eq!(a.grasps, b.grasps);
+    assert_eq!(a.stats.isf_runs, 40);
+    let c = plan(&surface, &g, &PlanRequest { seed: 8, ..r }).unwrap();
+    assert_ne!(a.grasps, c.grasps, "the seed has no effect");
+}
+
+#[test]
+fn fingers_through_a_neighbour_are_rejected() {
+    let g = catalogue::builtin("default").unwrap();
+    let geometry = GripperGeometry::new(&g);
+    let grasp = top_down([0.0, 0.0, 0.010], 0.0);
+    // A second pin 8 mm from the first's surface: the 6 mm finger opening to 28 mm lands on it.
+    let crowded = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.028, 0.0, 0.08)]);
+    let alone = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.060, 0.0, 0.08)]);
+    let check = |s: &ObjectSurface| {
+        geometry.check_pick(
+            &grasp,
+            0.028,
+            0.020,
+            0.05,
+            s.cloud().points(),
+            s.index(),
+            Some(&bin()),
+            3,
+        )
+    };
+    assert!(
+        matches!(check(&crowded), Err(Hit::Cloud { .. })),
+        "{:?}",
+        check(&crowded)
+    );
+    assert_eq!(check(&alone), Ok(()));
+}
+
+#[test]
+fn fingers_through_a_bin_wall_are_rejected() {
+    let g = catalogue::builtin("default").unwrap();
+    let geometry = GripperGeometry::new(&g);
+    let surface = scene(&[]);
+    let check = |x: Real| {
+        let grasp = top_down([x, 0.0, 0.010], 0.0);
+        geometry.check_pick(
+            &grasp,
+            0.028,
+            0.020,
+            0.05,
+            surface.cloud().points(),
+            surface.index(),
+            Some(&bin()),
+            3,
+        )
+    };
+    // Wall inside face at x = 0.15; the finger's outer face is 14 + 6 mm from the TCP.
+    assert_eq!(check(0.140), Err(Hit::Bin));
+    assert_eq!(check(0.100), Ok(()));
+    // And the planner keeps none of the grasps on a pin pressed against the wall.
+    let against_wall = scene(&[pin_at(0.138, 0.0, 0.08)]);
+    let r = PlanRequest {
+        max_isf_runs: 60,
+        ..request()
+    };
+    let result = plan(&against_wall, &g, &r).unwrap();
+    assert!(
+        result.grasps.iter().all(|gr| {
+            let jaw = gr.scene_from_tool.rotation * Vector3::x();
+            // Jaw across the pin would put a finger in the wall.
+            jaw.x.abs() < 0.5
+        }),
+        "a grasp through the wall was kept"
+    );
+}
+
+#[test]
+fn approach_from_below_is_unreachable() {
+    let surface = scene(&[pin_at(0.0, 0.0, 0.08)]);
+    let g = catalogue::builtin("default").unwrap();
+    let up = PlanRequest {
+        approach: ApproachConstraint {
+            direction: Vector3::z(),
+            max_tilt_rad: 0.5,
+        },
+        ..request()
+    };
+    assert!(matches!(
+        plan(&surface, &g, &up),
+        Err(PlanError::Contradiction(_))
+    ));
+    // Without a bin, upward approaches are legal but the planner's cone still binds.
+    let down = PlanRequest {
+        approach: ApproachConstraint {
+            direction: -Vector3::z(),
+            max_tilt_rad: 0.2,
+        },
+        ..request()
+    };
+    let result = plan(&surface, &g, &down).unwrap();
+    for grasp in &result.grasps {
+        let approach = grasp.scene_from_tool.rotation * Vector3::z();
+        assert!(approach.dot(&-Vector3::z()) >= 0.2f64.cos() - 1e-9);
+    }
+}
+
+#[test]
+fn bad_requests_are_refused() {
+    let surface = scene(&[pin_at(0.0, 0.0, 0.08)]);
+    let g = catalogue::builtin("default").unwrap();
+    let check = |r: PlanRequest, want: fn(&PlanError) -> bool| {
+        let err = plan(&surface, &g, &r).expect_err("accepted");
+        assert!(want(&err), "{err}");
+    };
+    check(
+        PlanRequest {
+            max_grasps: 0,
+            ..request()
+        },
+        |e| matches!(e, PlanError::NoGraspsRequested),
+    );
+    check(
+        PlanRequest {
+            region: Some(Aabb {
+                min: [1.0, 1.0, 1.0],
+                max: [1.1, 1.1, 1.1],
+            }),
+            ..request()
+        },
+        |e| matches!(e, PlanError::EmptyRegion),
+    );
+    check(
+        PlanRequest {
+            region: Some(Aabb {
+                min: [0.1, 0.0, 0.0],
+                max: [0.0, 0.1, 0.1],
+            }),
+            ..request()
+        },
+        |e| matches!(e, PlanError::Contradiction(_)),
+    );
+    check(
+        PlanRequest {
+            region: Some(Aabb {
+                min: [-0.1, -0.1, 0.0],
+                max: [0.0, 0.1, 0.1],
+            }),
+            workspace: Some(Aabb {
+                min: [0.2, -0.1, 0.0],
+                max: [0.3, 0.1, 0.2],
+            }),
+            ..request()
+        },
+        |e| matches!(e, PlanError::Contradiction(_)),
+    );
+    check(
+        PlanRequest {
+            mode: Mode::Learned,
+            ..request()
+        },
+        |e| matches!(e, PlanError::LearnedUnavailable),
+    );
+    check(
+        PlanRequest {
+            time_budget_s: Some(-1.0),
+            ..request()
+        },
+        |e| matches!(e, PlanError::InvalidParameter { .. }),
+    );
+    check(
+        PlanRequest {
+            approach: ApproachConstraint {
+                direction: Vector3::new(0.0, 0.0, -2.0),
+                max_tilt_rad: 0.3,
+            },
+            ..request()
+        },
+        |e| matches!(e, PlanError::InvalidParameter { .. }),
+    );
+}
+
+#[test]
+fn workspace_and_robot_bound_the_grasps() {
+    let surface = scene(&[pin_at(0.0, 0.0, 0.08)]);
+    let g = catalogue::builtin("default").unwrap();
+    // Only the half of the pin with y > 0 is in the workspace.
+    let ws = Aabb {
+        min: [-0.2, 0.0, -0.1],
+        max: [0.2, 0.2, 0.3],
+    };
+    let result = plan(
+        &surface,
+        &g,
+        &PlanRequest {
+            workspace: Some(ws),
+            max_isf_runs: 80,
+            ..request()
+        },
+    )
+    .unwrap();
+    assert!(!result.grasps.is_empty());
+    assert!(
+        result
+            .grasps
+            .iter()
+            .all(|gr| gr.scene_from_tool.translation.vector.y >= 0.0)
+    );
+    // A robot 2 m away cannot reach the bin: everything is a reach rejection.
+    let far = RobotModel::lr_mate_200id_7l(Pose::translation(2.0, 0.0, 0.0), 0.16);
+    let result = plan(
+        &surface,
+        &g,
+        &PlanRequest {
+            robot: Some(far),
+            max_isf_runs: 24,
+            ..request()
+        },
+    )
+    .unwrap();
+    assert!(result.grasps.is_empty());
+    assert!(result.stats.reach_rejections > 0);
+    // Next to the bin, it can.
+    let near = RobotModel::lr_mate_200id_7l(Pose::translation(0.0, -0.45, 0.0), 0.16);
+    let result = plan(
+        &surface,
+        &g,
+        &PlanRequest {
+            robot: Some(near),
+            max_isf_runs: 80,
+            ..request()
+        },
+    )
+    .unwrap();
+    assert!(!result.grasps.is_empty(), "{:?}", result.stats);
+    for gr in &result.grasps {
+        assert!(!near.inverse(&gr.scene_from_tool).is_empty());
+    }
+}
+
+#[test]
+fn lr_mate_forward_kinematics_matches_published_dimensions() {
+    let robot = RobotModel::lr_mate_200id_7l(Pose::identity(), 0.0);
+    // All joints at zero: the flange points forward at x = a1 + c3 + c4, z = c1 + c2 − a2.
+    let zero = robot.forward_flange(&[0.0; 6]).translation.vector;
+    assert!(
+        (zero - Vector3::new(0.55, 0.0, 0.805)).norm() < 1e-9,
+        "{zero:?}"
+    );
+    // J1 at +90°: the same point swung onto +y.
+    let j1 = robot
+        .forward_flange(&[90f64.to_radians(), 0.0, 0.0, 0.0, 0.0, 0.0])
+        .translation
+        .vector;
+    assert!(
+        (j1 - Vector3::new(0.0, 0.55, 0.805)).norm() < 1e-9,
+        "{j1:?}"
+    );
+    // IK of a top-down pose over the bin returns solutions whose FK lands on it.
+    let target = top_down([0.45, 0.0, 0.10], 0.3);
+    let solutions = robot.inverse(&target);
+    assert!(!solutions.is_empty());
+    for s in &solutions {
+        let back = robot.forward_flange(s);
+        assert!((back.translation.vector - target.translation.vector).norm() < 1e-6);
+        assert!(back.rotation.angle_to(&target.rotation) < 1e-6);
+    }
+    // Out of reach: 1.5 m away.
+    assert!(robot.inverse(&top_down([1.5, 0.0, 0.1], 0.0)).is_empty());
+    let _ = Point3::origin();
+}
