@@ -58,7 +58,8 @@ fn curved_groove_spec() -> GripperSpec {
         for a in 0..arc_steps {
             let theta = -half_angle + 2.0 * half_angle * (a as Real + 0.5) / arc_steps as Real;
             for b in 0..breadth_steps {
-                let y = -PAD_BREADTH_M / 2.0 + PAD_BREADTH_M * (b as Real + 0.5) / breadth_steps as Real;
+                let y = -PAD_BREADTH_M / 2.0
+                    + PAD_BREADTH_M * (b as Real + 0.5) / breadth_steps as Real;
                 let radial = [sign * theta.cos(), 0.0, theta.sin()];
                 points_m.push([r * radial[0], y, r * radial[2]]);
                 normals.push([-radial[0], 0.0, -radial[2]]);
@@ -68,14 +69,20 @@ fn curved_groove_spec() -> GripperSpec {
             name: name.into(),
             coupling: sign * 0.5,
             axis: None,
-            surface: SurfaceSpec { points_m, normals, mesh: None },
+            surface: SurfaceSpec {
+                points_m,
+                normals,
+                mesh: None,
+            },
             // Behind the groove bottom, with 0.5 mm clearance.
             collision: jaw_bodies(sign, r + 0.0005, r * half_angle.sin()),
         }
     };
     GripperSpec {
         name: "default".into(),
-        description: "parallel jaw with concave cylindrical-groove fingertips (10 mm radius), width 10-30 mm".into(),
+        description:
+            "parallel jaw with concave cylindrical-groove fingertips (10 mm radius), width 10-30 mm"
+                .into(),
         d_min_m: 0.010,
         d_max_m: 0.030,
         d0_m: 0.020,
@@ -103,7 +110,11 @@ fn flat_spec() -> GripperSpec {
             name: name.into(),
             coupling: sign * 0.5,
             axis: None,
-            surface: SurfaceSpec { points_m, normals, mesh: None },
+            surface: SurfaceSpec {
+                points_m,
+                normals,
+                mesh: None,
+            },
             collision: jaw_bodies(sign, d0 / 2.0 + 0.0005, PAD_BREADTH_M / 2.0),
         }
     };

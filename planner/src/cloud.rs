@@ -76,7 +76,9 @@ impl Aabb {
     /// Whether the box has positive extent on every axis and finite corners.
     #[must_use]
     pub fn is_valid(&self) -> bool {
-        (0..3).all(|k| self.min[k].is_finite() && self.max[k].is_finite() && self.min[k] < self.max[k])
+        (0..3).all(|k| {
+            self.min[k].is_finite() && self.max[k].is_finite() && self.min[k] < self.max[k]
+        })
     }
 }
 
@@ -94,14 +96,23 @@ impl PointCloud {
     /// A cloud of positions only. Every coordinate must be finite.
     pub fn new(points: Vec<Point3<f32>>) -> Result<Self, CloudError> {
         check_points(&points)?;
-        Ok(Self { points, normals: None })
+        Ok(Self {
+            points,
+            normals: None,
+        })
     }
 
     /// A cloud with one unit normal per point.
-    pub fn with_normals(points: Vec<Point3<f32>>, normals: Vec<Vector3<f32>>) -> Result<Self, CloudError> {
+    pub fn with_normals(
+        points: Vec<Point3<f32>>,
+        normals: Vec<Vector3<f32>>,
+    ) -> Result<Self, CloudError> {
         check_points(&points)?;
         if normals.len() != points.len() {
-            return Err(CloudError::NormalCountMismatch { points: points.len(), normals: normals.len() });
+            return Err(CloudError::NormalCountMismatch {
+                points: points.len(),
+                normals: normals.len(),
+            });
         }
         for (index, n) in normals.iter().enumerate() {
             let length = n.norm();
@@ -109,7 +120,10 @@ impl PointCloud {
                 return Err(CloudError::BadNormal { index, length });
             }
         }
-        Ok(Self { points, normals: Some(normals) })
+        Ok(Self {
+            points,
+            normals: Some(normals),
+        })
     }
 
     /// Number of points.
@@ -139,7 +153,9 @@ impl PointCloud {
     /// The points inside `region`, with their normals.
     #[must_use]
     pub fn crop(&self, region: &Aabb) -> Self {
-        let keep: Vec<usize> = (0..self.len()).filter(|&i| region.contains(&self.points[i])).collect();
+        let keep: Vec<usize> = (0..self.len())
+            .filter(|&i| region.contains(&self.points[i]))
+            .collect();
         self.select(&keep)
     }
 
@@ -148,7 +164,10 @@ impl PointCloud {
     pub fn select(&self, indices: &[usize]) -> Self {
         Self {
             points: indices.iter().map(|&i| self.points[i]).collect(),
-            normals: self.normals.as_ref().map(|n| indices.iter().map(|&i| n[i]).collect()),
+            normals: self
+                .normals
+                .as_ref()
+                .map(|n| indices.iter().map(|&i| n[i]).collect()),
         }
     }
 
@@ -170,7 +189,12 @@ impl PointCloud {
                 (p.z / voxel_size_m).floor() as i64,
             ]
         };
-        let mut order: Vec<([i64; 3], usize)> = self.points.iter().enumerate().map(|(i, p)| (key(p), i)).collect();
+        let mut order: Vec<([i64; 3], usize)> = self
+            .points
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (key(p), i))
+            .collect();
         order.sort_unstable();
         let mut points = Vec::new();
         let mut normals = self.normals.as_ref().map(|_| Vec::new());
@@ -232,7 +256,11 @@ impl PointCloud {
     /// pixel), returning the cleaned cloud and how many points were dropped.
     #[must_use]
     pub fn finite_only(points: &[Point3<f32>]) -> (Vec<Point3<f32>>, usize) {
-        let kept: Vec<Point3<f32>> = points.iter().copied().filter(|p| p.iter().all(|c| c.is_finite())).collect();
+        let kept: Vec<Point3<f32>> = points
+            .iter()
+            .copied()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .collect();
         let dropped = points.len() - kept.len();
         (kept, dropped)
     }
@@ -250,7 +278,12 @@ impl PointCloud {
 fn check_points(points: &[Point3<f32>]) -> Result<(), CloudError> {
     for (index, p) in points.iter().enumerate() {
         if !p.iter().all(|c| c.is_finite()) {
-            return Err(CloudError::NonFinitePoint { index, x: p.x, y: p.y, z: p.z });
+            return Err(CloudError::NonFinitePoint {
+                index,
+                x: p.x,
+                y: p.y,
+                z: p.z,
+            });
         }
     }
     Ok(())
@@ -270,9 +303,14 @@ fn pca_normal<'a>(neighbours: impl Iterator<Item = &'a Point3<f32>>) -> Vector3<
         .eigenvalues
         .iter()
         .enumerate()
-        .fold((0, f64::INFINITY), |best, (i, &v)| if v < best.1 { (i, v) } else { best });
+        .fold(
+            (0, f64::INFINITY),
+            |best, (i, &v)| if v < best.1 { (i, v) } else { best },
+        );
     let n = eig.eigenvectors.column(imin).into_owned();
-    n.try_normalize(1e-12).unwrap_or_else(Vector3::z).cast::<f32>()
+    n.try_normalize(1e-12)
+        .unwrap_or_else(Vector3::z)
+        .cast::<f32>()
 }
 
 #[cfg(test)]
@@ -291,8 +329,12 @@ mod tests {
 
     #[test]
     fn nan_point_is_named() {
-        let err = PointCloud::new(vec![Point3::origin(), Point3::new(0.0, f32::NAN, 1.0)]).unwrap_err();
-        assert!(matches!(err, CloudError::NonFinitePoint { index: 1, .. }), "{err}");
+        let err =
+            PointCloud::new(vec![Point3::origin(), Point3::new(0.0, f32::NAN, 1.0)]).unwrap_err();
+        assert!(
+            matches!(err, CloudError::NonFinitePoint { index: 1, .. }),
+            "{err}"
+        );
     }
 
     #[test]
@@ -300,7 +342,10 @@ mod tests {
         let pts = vec![Point3::origin(); 2];
         assert!(matches!(
             PointCloud::with_normals(pts.clone(), vec![Vector3::z()]),
-            Err(CloudError::NormalCountMismatch { points: 2, normals: 1 })
+            Err(CloudError::NormalCountMismatch {
+                points: 2,
+                normals: 1
+            })
         ));
         assert!(matches!(
             PointCloud::with_normals(pts, vec![Vector3::z(), Vector3::new(0.0, 0.0, 2.0)]),
@@ -311,7 +356,9 @@ mod tests {
     #[test]
     fn normals_of_a_plane_face_the_viewpoint() {
         let mut cloud = PointCloud::new(grid(20, 0.002)).unwrap();
-        cloud.estimate_normals(10, Point3::new(0.0, 0.0, -1.0)).unwrap();
+        cloud
+            .estimate_normals(10, Point3::new(0.0, 0.0, -1.0))
+            .unwrap();
         for n in cloud.normals().unwrap() {
             assert!((n.z + 1.0).abs() < 1e-4, "{n:?}");
         }
@@ -331,7 +378,10 @@ mod tests {
     #[test]
     fn crop_keeps_inside_points_only() {
         let cloud = PointCloud::new(grid(10, 0.01)).unwrap();
-        let region = Aabb { min: [0.015, -1.0, -1.0], max: [0.035, 1.0, 1.0] };
+        let region = Aabb {
+            min: [0.015, -1.0, -1.0],
+            max: [0.035, 1.0, 1.0],
+        };
         let cropped = cloud.crop(&region);
         assert_eq!(cropped.len(), 20);
         assert!(cropped.points().iter().all(|p| region.contains(p)));
@@ -339,8 +389,11 @@ mod tests {
 
     #[test]
     fn finite_only_drops_missing_pixels() {
-        let (kept, dropped) =
-            PointCloud::finite_only(&[Point3::origin(), Point3::new(f32::NAN, 0.0, 0.0), Point3::new(0.0, f32::INFINITY, 0.0)]);
+        let (kept, dropped) = PointCloud::finite_only(&[
+            Point3::origin(),
+            Point3::new(f32::NAN, 0.0, 0.0),
+            Point3::new(0.0, f32::INFINITY, 0.0),
+        ]);
         assert_eq!((kept.len(), dropped), (1, 2));
     }
 }

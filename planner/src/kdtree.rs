@@ -15,7 +15,9 @@ pub struct PointIndex {
 
 impl std::fmt::Debug for PointIndex {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("PointIndex").field("len", &self.len).finish_non_exhaustive()
+        f.debug_struct("PointIndex")
+            .field("len", &self.len)
+            .finish_non_exhaustive()
     }
 }
 
@@ -24,8 +26,15 @@ impl PointIndex {
     #[must_use]
     pub fn build(points: &[Point3<f32>]) -> Self {
         let entries: Vec<[f32; 3]> = points.iter().map(|p| [p.x, p.y, p.z]).collect();
-        let tree = if entries.is_empty() { None } else { ImmutableKdTree::new_from_slice(&entries).ok() };
-        Self { tree, len: points.len() }
+        let tree = if entries.is_empty() {
+            None
+        } else {
+            ImmutableKdTree::new_from_slice(&entries).ok()
+        };
+        Self {
+            tree,
+            len: points.len(),
+        }
     }
 
     /// Number of indexed points.
@@ -44,7 +53,10 @@ impl PointIndex {
     #[must_use]
     pub fn nearest(&self, p: &Point3<f32>) -> Option<(usize, f32)> {
         let tree = self.tree.as_ref()?;
-        let found = tree.query(&[p.x, p.y, p.z]).nearest_one::<SquaredEuclidean<f32>>().execute();
+        let found = tree
+            .query(&[p.x, p.y, p.z])
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
         Some((found.item as usize, found.distance))
     }
 
@@ -85,12 +97,18 @@ mod tests {
     use super::*;
 
     fn brute_nearest(points: &[Point3<f32>], q: &Point3<f32>) -> f32 {
-        points.iter().map(|p| (p - q).norm_squared()).fold(f32::INFINITY, f32::min)
+        points
+            .iter()
+            .map(|p| (p - q).norm_squared())
+            .fold(f32::INFINITY, f32::min)
     }
 
     fn arb_points() -> impl Strategy<Value = Vec<Point3<f32>>> {
-        prop::collection::vec((-1.0f32..1.0, -1.0f32..1.0, -1.0f32..1.0), 1..400)
-            .prop_map(|v| v.into_iter().map(|(x, y, z)| Point3::new(x, y, z)).collect())
+        prop::collection::vec((-1.0f32..1.0, -1.0f32..1.0, -1.0f32..1.0), 1..400).prop_map(|v| {
+            v.into_iter()
+                .map(|(x, y, z)| Point3::new(x, y, z))
+                .collect()
+        })
     }
 
     proptest! {
@@ -136,8 +154,9 @@ mod tests {
     #[test]
     fn flat_cloud_is_handled() {
         // A bin floor: every point has z = 0. The mutable kiddo tree fails on such input.
-        let points: Vec<Point3<f32>> =
-            (0..100_000).map(|i| Point3::new((i % 400) as f32 * 1e-3, (i / 400) as f32 * 1e-3, 0.0)).collect();
+        let points: Vec<Point3<f32>> = (0..100_000)
+            .map(|i| Point3::new((i % 400) as f32 * 1e-3, (i / 400) as f32 * 1e-3, 0.0))
+            .collect();
         let index = PointIndex::build(&points);
         let q = Point3::new(0.1005, 0.0502, 0.01);
         let (_, d2) = index.nearest(&q).unwrap();

@@ -43,12 +43,18 @@ pub fn pose_from_axes(tcp: Point3, approach: Vector3, jaw: Vector3) -> Option<Po
     let x = (jaw - z * z.dot(&jaw)).try_normalize(1e-9)?;
     let y = z.cross(&x);
     let rot = Rotation::from_matrix(&nalgebra::Matrix3::from_columns(&[x, y, z]));
-    Some(Pose::from_parts(nalgebra::Translation3::from(tcp.coords), rot))
+    Some(Pose::from_parts(
+        nalgebra::Translation3::from(tcp.coords),
+        rot,
+    ))
 }
 
 /// `pose` moved by `offset` and turned by the rotation vector `axis_angle` about its own origin.
 #[must_use]
 pub fn perturbed(pose: &Pose, offset: Vector3, axis_angle: Vector3) -> Pose {
     let rot = Rotation::from_scaled_axis(axis_angle);
-    Pose::from_parts(nalgebra::Translation3::from(pose.translation.vector + offset), rot * pose.rotation)
+    Pose::from_parts(
+        nalgebra::Translation3::from(pose.translation.vector + offset),
+        rot * pose.rotation,
+    )
 }

@@ -112,7 +112,13 @@ pub fn transformed(cloud: &PointCloud, pose: &Pose) -> PointCloud {
     let pose32: nalgebra::Isometry3<f32> = nalgebra::convert(*pose);
     let points = cloud.points().iter().map(|p| pose32 * p).collect();
     match cloud.normals() {
-        Some(normals) => build(points, normals.iter().map(|n| (pose32.rotation * n).normalize()).collect()),
+        Some(normals) => build(
+            points,
+            normals
+                .iter()
+                .map(|n| (pose32.rotation * n).normalize())
+                .collect(),
+        ),
         None => PointCloud::new(points).unwrap_or_default(),
     }
 }
