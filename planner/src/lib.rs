@@ -15,6 +15,7 @@ pub mod kmeans;
 pub mod math;
 pub mod plan;
 pub mod reach;
+pub mod render;
 pub mod synthetic;
 
 pub use cloud::{Aabb, CloudError, PointCloud};
