@@ -1,0 +1,308 @@
+//! `graspctl`: talk to a grasp-server from the shell.
+//!
+//! `graspctl plan --cloud scene.ply --gripper default --n 10 [--json] [--png out.png]`,
+//! `graspctl grippers`, `graspctl validate FILE.toml`, `graspctl health`.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use grasp_client::{ClientConfig, GraspClient, cloud_file, gripper_arg};
+use grasp_proto::v1;
+use serde_json::json;
+
+#[derive(Parser)]
+#[command(
+    name = "graspctl",
+    about = "Client for the grasp planning service",
+    version
+)]
+struct Cli {
+    /// Server endpoint(s), tried in order.
+    #[arg(
+        long = "endpoint",
+        env = "GRASP_ENDPOINT",
+        value_delimiter = ',',
+        default_value = "http://127.0.0.1:50051",
+        global = true
+    )]
+    endpoints: Vec<String>,
+    /// Deadline of each call, seconds.
+    #[arg(long, default_value_t = 10.0, global = true)]
+    deadline_s: f64,
+    /// Print JSON instead of a table.
+    #[arg(long, global = true)]
+    json: bool,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Plan grasps on a cloud file (.ply or .pcd, metres) and print them ranked.
+    Plan {
+        /// The cloud.
+        #[arg(long)]
+        cloud: PathBuf,
+        /// A catalogue name or a gripper TOML file.
+        #[arg(long, default_value = "default")]
+        gripper: String,
+        /// Number of grasps.
+        #[arg(long, default_value_t = 10)]
+        n: u32,
+        /// Seed of the start sampling.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Most ISF runs (0: the server's default).
+        #[arg(long, default_value_t = 0)]
+        max_isf_runs: u32,
+        /// Draw the grasps over a top view of the cloud into this PNG.
+        #[arg(long)]
+        png: Option<PathBuf>,
+    },
+    /// List the server's grippers.
+    Grippers,
+    /// Validate a gripper TOML file (or a catalogue name) on the server.
+    Validate {
+        /// The file or name.
+        gripper: String,
+    },
+    /// Ask the server's health service.
+    Health {
+        /// Service to ask about ("" = the whole server).
+        #[arg(long, default_value = "")]
+        service: String,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("graspctl: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    match runtime.block_on(run(cli)) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("graspctl: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    anyhow::ensure!(
+        cli.deadline_s.is_finite() && cli.deadline_s > 0.0,
+        "--deadline-s must be a positive number of seconds"
+    );
+    let config = ClientConfig {
+        endpoints: cli.endpoints.clone(),
+        deadline: Duration::from_secs_f64(cli.deadline_s),
+        ..ClientConfig::default()
+    };
+    let client = GraspClient::connect(&config).await?;
+    match cli.command {
+        Command::Plan {
+            cloud,
+            gripper,
+            n,
+            seed,
+            max_isf_runs,
+            png,
+        } => {
+            let points = cloud_file::read_cloud(&cloud)
+                .with_context(|| format!("reading {}", cloud.display()))?;
+            anyhow::ensure!(!points.is_empty(), "{}: no finite points", cloud.display());
+            let request = v1::PlanGraspsRequest {
+                cloud: Some(grasp_proto::convert::encode_cloud(
+                    &points,
+                    &cloud.display().to_string(),
+                )),
+                gripper: Some(gripper_arg(&gripper)?),
+                max_grasps: n,
+                seed,
+                max_isf_runs,
+                ..Default::default()
+            };
+            let reply = client.plan(request).await?;
+            if let Some(path) = &png {
+                grasp_client::render::write_png(path, &points, &reply.grasps)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            if cli.json {
+                println!("{}", serde_json::to_string_pretty(&plan_json(&reply))?);
+            } else {
+                print_table(&reply);
+            }
+        }
+        Command::Grippers => {
+            let reply = client.list_grippers(false).await?;
+            if cli.json {
+                let list: Vec<_> = reply.grippers.iter().map(info_json).collect();
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &json!({ "default": reply.default_gripper, "grippers": list })
+                    )?
+                );
+            } else {
+                println!(
+                    "{:<12} {:>8} {:>8} {:>8} {:>7} {:>7}  description",
+                    "name", "min mm", "max mm", "d0 mm", "fingers", "points"
+                );
+                for g in &reply.grippers {
+                    println!(
+                        "{:<12} {:>8.1} {:>8.1} {:>8.1} {:>7} {:>7}  {}",
+                        g.name,
+                        g.d_min_m * 1e3,
+                        g.d_max_m * 1e3,
+                        g.d0_m * 1e3,
+                        g.fingers,
+                        g.surface_points,
+                        g.description
+                    );
+                }
+            }
+        }
+        Command::Validate { gripper } => {
+            let reply = client.validate_gripper(gripper_arg(&gripper)?).await?;
+            if cli.json {
+                println!(
+                    "{}",
+                    serde_json::to_string_pretty(
+                        &json!({ "valid": reply.valid, "error": reply.error, "info": reply.info.as_ref().map(info_json) })
+                    )?
+                );
+            } else if reply.valid {
+                let g = reply.info.unwrap_or_default();
+                println!(
+                    "valid: {} ({} fingers, {} surface points, width {:.1}-{:.1} mm)",
+                    g.name,
+                    g.fingers,
+                    g.surface_points,
+                    g.d_min_m * 1e3,
+                    g.d_max_m * 1e3
+                );
+            } else {
+                println!("invalid: {}", reply.error);
+            }
+            return Ok(if reply.valid {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(2)
+            });
+        }
+        Command::Health { service } => {
+            let status = client.health(&service).await?;
+            let name = status.as_str_name();
+            if cli.json {
+                println!("{}", json!({ "service": service, "status": name }));
+            } else {
+                println!("{name}");
+            }
+            return Ok(if name == "SERVING" {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::from(3)
+            });
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+fn info_json(g: &v1::GripperInfo) -> serde_json::Value {
+    json!({
+        "name": g.name, "description": g.description, "d_min_m": g.d_min_m, "d_max_m": g.d_max_m,
+        "d0_m": g.d0_m, "fingers": g.fingers, "surface_points": g.surface_points,
+    })
+}
+
+fn pose_json(p: Option<&v1::Pose>) -> serde_json::Value {
+    let p = p.cloned().unwrap_or_default();
+    let t = p.position_m.unwrap_or_default();
+    let q = p.orientation.unwrap_or_default();
+    json!({ "position_m": [t.x, t.y, t.z], "orientation_xyzw": [q.x, q.y, q.z, q.w] })
+}
+
+fn approach(p: Option<&v1::Pose>) -> [f64; 3] {
+    p.and_then(|p| grasp_proto::convert::pose("grasp", p).ok())
+        .map_or([0.0; 3], |pose| {
+            let z = pose.rotation * grasp_planner::math::Vector3::z();
+            [z.x, z.y, z.z]
+        })
+}
+
+fn plan_json(r: &v1::PlanGraspsResponse) -> serde_json::Value {
+    let grasps: Vec<_> = r
+        .grasps
+        .iter()
+        .map(|g| {
+            let parts = g.score_parts.unwrap_or_default();
+            json!({
+                "rank": g.rank, "score": g.score, "fitting_error": g.fitting_error, "width_m": g.width_m,
+                "open_width_m": g.open_width_m, "scene_from_tool": pose_json(g.scene_from_tool.as_ref()),
+                "pregrasp": pose_json(g.pregrasp.as_ref()), "approach": approach(g.scene_from_tool.as_ref()),
+                "coverage": g.coverage,
+                "score_parts": { "fit": parts.fit, "coverage": parts.coverage, "antipodality": parts.antipodality, "centring": parts.centring, "clearance": parts.clearance },
+            })
+        })
+        .collect();
+    let s = r.stats.unwrap_or_default();
+    json!({
+        "frame_id": r.frame_id,
+        "grasps": grasps,
+        "stats": {
+            "points": s.points, "isf_runs": s.isf_runs, "isf_iterations": s.isf_iterations, "fit_failures": s.fit_failures,
+            "collision_rejections": s.collision_rejections, "reach_rejections": s.reach_rejections, "duplicates": s.duplicates,
+            "time_to_first_s": s.time_to_first_s, "elapsed_s": s.elapsed_s, "prepare_s": s.prepare_s,
+            "stop": v1::PlanStop::try_from(s.stop).map_or("UNKNOWN", |x| x.as_str_name()),
+        },
+    })
+}
+
+fn print_table(r: &v1::PlanGraspsResponse) {
+    println!(
+        "{:>4} {:>6} {:>10} {:>8}  {:>26}  {:>22}",
+        "rank", "score", "fit error", "width mm", "position mm (x, y, z)", "approach (x, y, z)"
+    );
+    for g in &r.grasps {
+        let t = g
+            .scene_from_tool
+            .as_ref()
+            .and_then(|p| p.position_m)
+            .unwrap_or_default();
+        let a = approach(g.scene_from_tool.as_ref());
+        println!(
+            "{:>4} {:>6.3} {:>10.2e} {:>8.2}  {:>8.1} {:>8.1} {:>8.1}  {:>6.3} {:>6.3} {:>6.3}",
+            g.rank,
+            g.score,
+            g.fitting_error,
+            g.width_m * 1e3,
+            t.x * 1e3,
+            t.y * 1e3,
+            t.z * 1e3,
+            a[0],
+            a[1],
+            a[2]
+        );
+    }
+    let s = r.stats.unwrap_or_default();
+    println!(
+        "{} grasps from {} points; {} ISF runs in {:.1} ms (prepare {:.1} ms), stopped: {}",
+        r.grasps.len(),
+        s.points,
+        s.isf_runs,
+        s.elapsed_s * 1e3,
+        s.prepare_s * 1e3,
+        v1::PlanStop::try_from(s.stop).map_or("UNKNOWN", |x| x.as_str_name())
+    );
+}

@@ -1,0 +1,237 @@
+//! Reading point clouds from files: PLY (ASCII or binary, `x y z` and optionally
+//! `nx ny nz` on the `vertex` element) and PCD (ASCII or binary, `x y z` and optionally
+//! `normal_x normal_y normal_z`). Points with a non-finite coordinate (a sensor's missing
+//! pixels) are dropped; normals are kept only if every kept point has a unit one.
+
+use std::path::Path;
+
+use grasp_planner::PointCloud;
+use nalgebra::{Point3, Vector3};
+
+/// Why a cloud file could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum CloudFileError {
+    /// The file could not be opened or read.
+    #[error("{path}: {why}")]
+    Read {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        why: String,
+    },
+    /// The extension is neither `.ply` nor `.pcd`.
+    #[error("{0}: unknown cloud format (use .ply or .pcd)")]
+    Format(String),
+    /// The file lacks a coordinate.
+    #[error("{path}: no {field} property")]
+    MissingField {
+        /// The file.
+        path: String,
+        /// The property.
+        field: &'static str,
+    },
+}
+
+/// Reads a `.ply` or `.pcd` file.
+pub fn read_cloud(path: &Path) -> Result<PointCloud, CloudFileError> {
+    let name = path.display().to_string();
+    let rows = match path
+        .extension()
+        .and_then(|e| e.to_str())
+        .map(str::to_ascii_lowercase)
+        .as_deref()
+    {
+        Some("ply") => read_ply(path, &name)?,
+        Some("pcd") => read_pcd(path, &name)?,
+        _ => return Err(CloudFileError::Format(name)),
+    };
+    Ok(to_cloud(rows))
+}
+
+/// Positions, and normals where the file has them.
+type Rows = (Vec<[f32; 3]>, Option<Vec<[f32; 3]>>);
+
+fn to_cloud((points, normals): Rows) -> PointCloud {
+    let keep: Vec<usize> = (0..points.len())
+        .filter(|&i| points[i].iter().all(|c| c.is_finite()))
+        .collect();
+    let pts: Vec<Point3<f32>> = keep.iter().map(|&i| Point3::from(points[i])).collect();
+    if let Some(n) = normals {
+        let ns: Vec<Vector3<f32>> = keep.iter().map(|&i| Vector3::from(n[i])).collect();
+        if let Ok(c) = PointCloud::with_normals(pts.clone(), ns) {
+            return c;
+        }
+    }
+    // Every point is finite by construction.
+    PointCloud::new(pts).unwrap_or_default()
+}
+
+fn read_ply(path: &Path, name: &str) -> Result<Rows, CloudFileError> {
+    use ply_rs_bw::parser::Parser;
+    use ply_rs_bw::ply::{DefaultElement, Property};
+    let read = |why: String| CloudFileError::Read {
+        path: name.to_owned(),
+        why,
+    };
+    let file = std::fs::File::open(path).map_err(|e| read(e.to_string()))?;
+    let mut reader = std::io::BufReader::new(file);
+    let ply = Parser::<DefaultElement>::new()
+        .read_ply(&mut reader)
+        .map_err(|e| read(e.to_string()))?;
+    let vertices = ply
+        .payload
+        .get("vertex")
+        .ok_or_else(|| read("no vertex element".into()))?;
+    let value = |e: &DefaultElement, key: &str| -> Option<f32> {
+        Some(match e.get(key)? {
+            Property::Float(v) => *v,
+            Property::Double(v) => *v as f32,
+            Property::Char(v) => f32::from(*v),
+            Property::UChar(v) => f32::from(*v),
+            Property::Short(v) => f32::from(*v),
+            Property::UShort(v) => f32::from(*v),
+            Property::Int(v) => *v as f32,
+            Property::UInt(v) => *v as f32,
+            _ => return None,
+        })
+    };
+    let mut points = Vec::with_capacity(vertices.len());
+    for v in vertices {
+        let get = |k: &'static str| {
+            value(v, k).ok_or(CloudFileError::MissingField {
+                path: name.to_owned(),
+                field: k,
+            })
+        };
+        points.push([get("x")?, get("y")?, get("z")?]);
+    }
+    let normals = vertices
+        .iter()
+        .map(|v| Some([value(v, "nx")?, value(v, "ny")?, value(v, "nz")?]))
+        .collect::<Option<Vec<_>>>();
+    Ok((points, normals))
+}
+
+fn read_pcd(path: &Path, name: &str) -> Result<Rows, CloudFileError> {
+    let read = |why: String| CloudFileError::Read {
+        path: name.to_owned(),
+        why,
+    };
+    let reader = pcd_rs::DynReader::open(path).map_err(|e| read(e.to_string()))?;
+    let fields: Vec<String> = reader
+        .meta()
+        .field_defs
+        .fields
+        .iter()
+        .map(|f| f.name.clone())
+        .collect();
+    let index = |k: &str| fields.iter().position(|f| f == k);
+    let need = |k: &'static str| {
+        index(k).ok_or(CloudFileError::MissingField {
+            path: name.to_owned(),
+            field: k,
+        })
+    };
+    let (ix, iy, iz) = (need("x")?, need("y")?, need("z")?);
+    let inormal = match (index("normal_x"), index("normal_y"), index("normal_z")) {
+        (Some(a), Some(b), Some(c)) => Some([a, b, c]),
+        _ => None,
+    };
+    let first = |f: &pcd_rs::Field| -> f32 {
+        use pcd_rs::Field as F;
+        match f {
+            F::F32(v) => v.first().copied().unwrap_or(f32::NAN),
+            F::F64(v) => v.first().map_or(f32::NAN, |&x| x as f32),
+            F::I8(v) => v.first().map_or(f32::NAN, |&x| f32::from(x)),
+            F::U8(v) => v.first().map_or(f32::NAN, |&x| f32::from(x)),
+            F::I16(v) => v.first().map_or(f32::NAN, |&x| f32::from(x)),
+            F::U16(v) => v.first().map_or(f32::NAN, |&x| f32::from(x)),
+            F::I32(v) => v.first().map_or(f32::NAN, |&x| x as f32),
+            F::U32(v) => v.first().map_or(f32::NAN, |&x| x as f32),
+            F::I64(v) => v.first().map_or(f32::NAN, |&x| x as f32),
+            F::U64(v) => v.first().map_or(f32::NAN, |&x| x as f32),
+        }
+    };
+    let (mut points, mut normals) = (Vec::new(), inormal.map(|_| Vec::new()));
+    for record in reader {
+        let record = record.map_err(|e| read(e.to_string()))?;
+        let f = &record.0;
+        points.push([first(&f[ix]), first(&f[iy]), first(&f[iz])]);
+        if let (Some(out), Some([a, b, c])) = (normals.as_mut(), inormal) {
+            out.push([first(&f[a]), first(&f[b]), first(&f[c])]);
+        }
+    }
+    Ok((points, normals))
+}
+
+/// Writes a cloud as binary little-endian PLY (`x y z` and `nx ny nz` when it has normals).
+pub fn write_ply(path: &Path, cloud: &PointCloud) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
+    write!(
+        out,
+        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n",
+        cloud.len()
+    )?;
+    if cloud.normals().is_some() {
+        write!(
+            out,
+            "property float nx\nproperty float ny\nproperty float nz\n"
+        )?;
+    }
+    write!(out, "end_header\n")?;
+    for (i, p) in cloud.points().iter().enumerate() {
+        for c in [p.x, p.y, p.z] {
+            out.write_all(&c.to_le_bytes())?;
+        }
+        if let Some(n) = cloud.normals() {
+            for c in [n[i].x, n[i].y, n[i].z] {
+                out.write_all(&c.to_le_bytes())?;
+            }
+        }
+    }
+    out.flush()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> std::path::PathBuf {
+        std::env::temp_dir().join(format!("grasp-client-{}-{name}", std::process::id()))
+    }
+
+    #[test]
+    fn binary_ply_round_trips() {
+        let cloud = grasp_planner::synthetic::sphere(0.02, 0.005);
+        let path = tmp("sphere.ply");
+        write_ply(&path, &cloud).unwrap();
+        assert_eq!(read_cloud(&path).unwrap(), cloud);
+        std::fs::remove_file(path).unwrap();
+    }
+
+    #[test]
+    fn ascii_ply_and_pcd_are_read_and_missing_pixels_dropped() {
+        let ply = tmp("a.ply");
+        std::fs::write(&ply, "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 2 3\n").unwrap();
+        let c = read_cloud(&ply).unwrap();
+        assert_eq!(c.len(), 2);
+        assert!(c.normals().is_none());
+        let pcd = tmp("a.pcd");
+        std::fs::write(
+            &pcd,
+            "VERSION .7\nFIELDS x y z normal_x normal_y normal_z\nSIZE 4 4 4 4 4 4\nTYPE F F F F F F\nCOUNT 1 1 1 1 1 1\nWIDTH 3\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 3\nDATA ascii\n0 0 0 0 0 1\nnan nan nan 0 0 1\n0.5 0.25 1 1 0 0\n",
+        )
+        .unwrap();
+        let c = read_cloud(&pcd).unwrap();
+        assert_eq!(c.len(), 2);
+        assert_eq!(c.points()[1], Point3::new(0.5, 0.25, 1.0));
+        assert_eq!(c.normals().unwrap()[1], Vector3::new(1.0, 0.0, 0.0));
+        assert!(matches!(
+            read_cloud(Path::new("x.xyz")),
+            Err(CloudFileError::Format(_))
+        ));
+        std::fs::remove_file(ply).unwrap();
+        std::fs::remove_file(pcd).unwrap();
+    }
+}

@@ -1,0 +1,286 @@
+//! Planning request and reply conversions.
+
+use grasp_planner::math::Vector3;
+use grasp_planner::{
+    ApproachConstraint, BinSpec, Grasp, Mode, PlanRequest, PlanResult, PlanStats, PlanStop,
+    RobotModel,
+};
+
+use crate::convert::{ConversionError, aabb, pose, required_vec3, to_pose, unit_vec3};
+use crate::v1;
+
+fn invalid(field: &str, why: impl Into<String>) -> ConversionError {
+    ConversionError::Invalid {
+        field: field.to_owned(),
+        why: why.into(),
+    }
+}
+
+/// The planner request for a wire request (everything but the cloud and the gripper, which
+/// the server decodes and resolves itself). `time_budget_s` is the request's own budget;
+/// the server tightens it to the deadline.
+pub fn plan_request(r: &v1::PlanGraspsRequest) -> Result<PlanRequest, ConversionError> {
+    let defaults = PlanRequest::default();
+    let approach = match &r.approach {
+        None => ApproachConstraint::default(),
+        Some(a) => ApproachConstraint {
+            direction: a
+                .direction
+                .as_ref()
+                .map_or(Ok(-Vector3::z()), |d| unit_vec3("approach.direction", d))?,
+            max_tilt_rad: match a.max_tilt_rad {
+                None => ApproachConstraint::default().max_tilt_rad,
+                Some(t) if t.is_finite() && t > 0.0 && t <= std::f64::consts::PI => t,
+                Some(t) => {
+                    return Err(invalid(
+                        "approach.max_tilt_rad",
+                        format!("{t} is not in (0, pi]"),
+                    ));
+                }
+            },
+        },
+    };
+    let bin = match &r.bin {
+        None => None,
+        Some(b) => {
+            let bin = BinSpec {
+                inner_min_m: required_vec3("bin.inner_min_m", b.inner_min_m.as_ref())?.into(),
+                inner_max_m: required_vec3("bin.inner_max_m", b.inner_max_m.as_ref())?.into(),
+                wall_thickness_m: b.wall_thickness_m,
+            };
+            if !bin.is_valid() {
+                return Err(invalid(
+                    "bin",
+                    "inner_min_m must be below inner_max_m on every axis and wall_thickness_m positive",
+                ));
+            }
+            Some(bin)
+        }
+    };
+    let robot = match &r.robot {
+        None => None,
+        Some(m) => {
+            if v1::RobotKind::try_from(m.kind).is_err() {
+                return Err(invalid(
+                    "robot.kind",
+                    format!("unknown robot kind {}", m.kind),
+                ));
+            }
+            Some(RobotModel {
+                scene_from_base: pose(
+                    "robot.scene_from_base",
+                    m.scene_from_base.as_ref().unwrap_or(&v1::Pose::default()),
+                )?,
+                flange_from_tool: pose(
+                    "robot.flange_from_tool",
+                    m.flange_from_tool.as_ref().unwrap_or(&v1::Pose::default()),
+                )?,
+            })
+        }
+    };
+    let mode = match v1::Mode::try_from(r.mode) {
+        Ok(v1::Mode::Unspecified | v1::Mode::Baseline) => Mode::Baseline,
+        Ok(v1::Mode::Learned) => Mode::Learned,
+        Err(_) => return Err(invalid("mode", format!("unknown mode {}", r.mode))),
+    };
+    let time_budget_s = match r.time_budget_s {
+        0.0 => None,
+        t if t.is_finite() && t > 0.0 => Some(t),
+        t => {
+            return Err(invalid(
+                "time_budget_s",
+                format!("{t} is not a positive number of seconds (0 means none)"),
+            ));
+        }
+    };
+    let pregrasp_offset_m = match r.pregrasp_offset_m {
+        None => defaults.pregrasp_offset_m,
+        Some(d) if d.is_finite() && d >= 0.0 => d,
+        Some(d) => {
+            return Err(invalid(
+                "pregrasp_offset_m",
+                format!("{d} is not a non-negative number of metres"),
+            ));
+        }
+    };
+    let or = |v: u32, d: usize| if v == 0 { d } else { v as usize };
+    Ok(PlanRequest {
+        region: r.region.as_ref().map(|b| aabb("region", b)).transpose()?,
+        max_grasps: or(r.max_grasps, defaults.max_grasps),
+        time_budget_s,
+        max_isf_runs: or(r.max_isf_runs, defaults.max_isf_runs),
+        seed: r.seed,
+        approach,
+        bin,
+        workspace: r
+            .workspace
+            .as_ref()
+            .map(|b| aabb("workspace", b))
+            .transpose()?,
+        robot,
+        mode,
+        clusters: or(r.clusters, defaults.clusters),
+        pregrasp_offset_m,
+        isf: defaults.isf,
+    })
+}
+
+/// The wire form of a grasp.
+#[must_use]
+pub fn to_grasp(rank: usize, g: &Grasp) -> v1::Grasp {
+    let p = &g.score_parts;
+    v1::Grasp {
+        rank: u32::try_from(rank).unwrap_or(u32::MAX),
+        scene_from_tool: Some(to_pose(&g.scene_from_tool)),
+        pregrasp: Some(to_pose(&g.pregrasp)),
+        width_m: g.width_m,
+        fitting_error: g.fitting_error,
+        score: g.score,
+        score_parts: Some(v1::ScoreParts {
+            fit: p.fit,
+            coverage: p.coverage,
+            antipodality: p.antipodality,
+            centring: p.centring,
+            clearance: p.clearance,
+        }),
+        coverage: g.coverage.clone(),
+        open_width_m: g.open_width_m,
+    }
+}
+
+fn count(n: usize) -> u32 {
+    u32::try_from(n).unwrap_or(u32::MAX)
+}
+
+/// The wire form of plan statistics.
+#[must_use]
+pub fn to_stats(s: &PlanStats, points: usize, prepare_s: f64) -> v1::PlanStats {
+    v1::PlanStats {
+        isf_runs: count(s.isf_runs),
+        isf_iterations: s.isf_iterations as u64,
+        fit_failures: count(s.fit_failures),
+        collision_rejections: count(s.collision_rejections),
+        reach_rejections: count(s.reach_rejections),
+        duplicates: count(s.duplicates),
+        time_to_first_s: s.time_to_first_s,
+        elapsed_s: s.elapsed_s,
+        stop: match s.stop {
+            PlanStop::GraspsFound => v1::PlanStop::GraspsFound,
+            PlanStop::TimeBudget => v1::PlanStop::TimeBudget,
+            PlanStop::RunBudget => v1::PlanStop::RunBudget,
+            PlanStop::Cancelled => v1::PlanStop::Cancelled,
+        }
+        .into(),
+        points: count(points),
+        prepare_s,
+    }
+}
+
+/// The wire form of a plan result (ranks from 1).
+#[must_use]
+pub fn to_response(
+    result: &PlanResult,
+    frame_id: &str,
+    points: usize,
+    prepare_s: f64,
+) -> v1::PlanGraspsResponse {
+    v1::PlanGraspsResponse {
+        grasps: result
+            .grasps
+            .iter()
+            .enumerate()
+            .map(|(i, g)| to_grasp(i + 1, g))
+            .collect(),
+        stats: Some(to_stats(&result.stats, points, prepare_s)),
+        frame_id: frame_id.to_owned(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn check(edit: impl FnOnce(&mut v1::PlanGraspsRequest), field: &str) {
+        let mut r = v1::PlanGraspsRequest::default();
+        edit(&mut r);
+        let err = plan_request(&r).unwrap_err();
+        assert!(
+            err.to_string().starts_with(field),
+            "expected an error naming {field}, got: {err}"
+        );
+    }
+
+    #[test]
+    fn defaults_match_the_planner() {
+        let r = plan_request(&v1::PlanGraspsRequest::default()).unwrap();
+        assert_eq!(r, PlanRequest::default());
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let v = |x, y, z| Some(v1::Vec3 { x, y, z });
+        check(|r| r.time_budget_s = f64::NAN, "time_budget_s");
+        check(|r| r.time_budget_s = -1.0, "time_budget_s");
+        check(
+            |r| {
+                r.approach = Some(v1::ApproachConstraint {
+                    direction: v(0.0, 0.0, -2.0),
+                    max_tilt_rad: None,
+                })
+            },
+            "approach.direction",
+        );
+        check(
+            |r| {
+                r.approach = Some(v1::ApproachConstraint {
+                    direction: None,
+                    max_tilt_rad: Some(4.0),
+                })
+            },
+            "approach.max_tilt_rad",
+        );
+        check(
+            |r| {
+                r.region = Some(v1::Box3 {
+                    min_m: v(0.0, 0.0, 0.0),
+                    max_m: v(1.0, -1.0, 1.0),
+                })
+            },
+            "region",
+        );
+        check(
+            |r| {
+                r.workspace = Some(v1::Box3 {
+                    min_m: None,
+                    max_m: v(1.0, 1.0, 1.0),
+                })
+            },
+            "workspace.min_m",
+        );
+        check(
+            |r| {
+                r.bin = Some(v1::BinSpec {
+                    inner_min_m: v(0.0, 0.0, 0.0),
+                    inner_max_m: v(1.0, 1.0, 1.0),
+                    wall_thickness_m: 0.0,
+                })
+            },
+            "bin",
+        );
+        check(|r| r.mode = 7, "mode");
+        check(|r| r.pregrasp_offset_m = Some(-0.1), "pregrasp_offset_m");
+        check(
+            |r| {
+                r.robot = Some(v1::RobotModel {
+                    kind: 0,
+                    scene_from_base: Some(v1::Pose {
+                        position_m: None,
+                        orientation: Some(v1::Quaternion::default()),
+                    }),
+                    flange_from_tool: None,
+                });
+            },
+            "robot.scene_from_base.orientation",
+        );
+    }
+}

@@ -1,0 +1,204 @@
+//! Server configuration: defaults, overridden by environment variables, overridden by flags;
+//! validated before anything binds.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Parser, ValueEnum};
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line, for log collectors.
+    Json,
+}
+
+/// The effective configuration of one server process.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "grasp-server", about = "gRPC grasp planning service", version)]
+pub struct Config {
+    /// gRPC listen address (planner, health, reflection).
+    #[arg(long, env = "GRASP_LISTEN", default_value = "0.0.0.0:50051")]
+    pub listen: SocketAddr,
+    /// Admin HTTP listen address (`/metrics`, `/live`, `/ready`).
+    #[arg(long, env = "GRASP_METRICS_LISTEN", default_value = "0.0.0.0:9090")]
+    pub metrics_listen: SocketAddr,
+    /// Largest request message accepted, bytes (a 1M-point cloud with normals is 24 MB).
+    #[arg(long, env = "GRASP_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_message_bytes: usize,
+    /// Most points accepted in one cloud.
+    #[arg(long, env = "GRASP_MAX_POINTS", default_value_t = 2_000_000)]
+    pub max_points: usize,
+    /// Plans running at once; 0 means one per CPU core.
+    #[arg(long, env = "GRASP_MAX_CONCURRENT_PLANS", default_value_t = 0)]
+    pub max_concurrent_plans: usize,
+    /// Plans that may wait for a slot; beyond these, requests are shed with RESOURCE_EXHAUSTED.
+    #[arg(long, env = "GRASP_MAX_QUEUED_PLANS", default_value_t = 8)]
+    pub max_queued_plans: usize,
+    /// Longest a plan may run when the client sets no deadline or a longer one, seconds.
+    #[arg(long, env = "GRASP_MAX_PLAN_TIME_S", default_value_t = 10.0)]
+    pub max_plan_time_s: f64,
+    /// Directory of extra gripper TOML files added to the built-in catalogue.
+    #[arg(long, env = "GRASP_GRIPPERS_DIR")]
+    pub grippers_dir: Option<PathBuf>,
+    /// After SIGTERM, how long to keep serving with health NOT_SERVING before refusing new
+    /// connections (lets load balancers notice), seconds.
+    #[arg(long, env = "GRASP_DRAIN_DELAY_S", default_value_t = 0.0)]
+    pub drain_delay_s: f64,
+    /// After the drain delay, how long in-flight calls may take to finish, seconds.
+    #[arg(long, env = "GRASP_SHUTDOWN_GRACE_S", default_value_t = 10.0)]
+    pub shutdown_grace_s: f64,
+    /// Log format.
+    #[arg(long, env = "GRASP_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    /// Log filter, e.g. `info` or `warn,grasp_server=debug`.
+    #[arg(long, env = "GRASP_LOG", default_value = "info")]
+    pub log: String,
+}
+
+/// A configuration value out of range.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("invalid configuration: --{flag} = {value}: {why}")]
+pub struct ConfigError {
+    /// The flag (its environment variable is `GRASP_` + upper case).
+    pub flag: &'static str,
+    /// The value given.
+    pub value: String,
+    /// The valid range.
+    pub why: &'static str,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        // Parsing no arguments yields the defaults (the environment is not read here).
+        Self {
+            listen: SocketAddr::from(([0, 0, 0, 0], 50051)),
+            metrics_listen: SocketAddr::from(([0, 0, 0, 0], 9090)),
+            max_message_bytes: 64 * 1024 * 1024,
+            max_points: 2_000_000,
+            max_concurrent_plans: 0,
+            max_queued_plans: 8,
+            max_plan_time_s: 10.0,
+            grippers_dir: None,
+            drain_delay_s: 0.0,
+            shutdown_grace_s: 10.0,
+            log_format: LogFormat::Text,
+            log: "info".into(),
+        }
+    }
+}
+
+impl Config {
+    /// Checks every value; called before binding.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let err = |flag, value: String, why| Err(ConfigError { flag, value, why });
+        if self.max_message_bytes < 1024 {
+            return err(
+                "max-message-bytes",
+                self.max_message_bytes.to_string(),
+                "must be at least 1024",
+            );
+        }
+        if self.max_points == 0 {
+            return err("max-points", "0".into(), "must be at least 1");
+        }
+        if self.listen == self.metrics_listen && self.listen.port() != 0 {
+            return err(
+                "metrics-listen",
+                self.metrics_listen.to_string(),
+                "must differ from --listen",
+            );
+        }
+        for (flag, v) in [
+            ("max-plan-time-s", self.max_plan_time_s),
+            ("drain-delay-s", self.drain_delay_s),
+            ("shutdown-grace-s", self.shutdown_grace_s),
+        ] {
+            if !(v.is_finite() && v >= 0.0 && v <= 3600.0) {
+                return err(
+                    flag,
+                    v.to_string(),
+                    "must be a number of seconds in [0, 3600]",
+                );
+            }
+        }
+        if self.max_plan_time_s == 0.0 {
+            return err("max-plan-time-s", "0".into(), "must be positive");
+        }
+        if self
+            .log
+            .parse::<tracing_subscriber::filter::Targets>()
+            .is_err()
+        {
+            return err(
+                "log",
+                self.log.clone(),
+                "must be a filter such as `info` or `warn,grasp_server=debug`",
+            );
+        }
+        Ok(())
+    }
+
+    /// Plans that may run at once.
+    #[must_use]
+    pub fn plan_slots(&self) -> usize {
+        if self.max_concurrent_plans > 0 {
+            self.max_concurrent_plans
+        } else {
+            std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+        }
+    }
+
+    /// The longest plan.
+    #[must_use]
+    pub fn max_plan_time(&self) -> Duration {
+        Duration::from_secs_f64(self.max_plan_time_s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn check(args: &[&str], flag: Option<&str>) {
+        let cfg =
+            Config::try_parse_from(std::iter::once("grasp-server").chain(args.iter().copied()))
+                .unwrap();
+        match (cfg.validate(), flag) {
+            (Ok(()), None) => {}
+            (Err(e), Some(f)) => assert_eq!(e.flag, f, "{e}"),
+            (got, want) => panic!("{args:?}: got {got:?}, wanted an error on {want:?}"),
+        }
+    }
+
+    #[test]
+    fn defaults_are_valid_and_match_the_parser() {
+        let parsed = Config::try_parse_from(["grasp-server"]).unwrap();
+        assert_eq!(parsed.listen, Config::default().listen);
+        assert_eq!(parsed.metrics_listen.port(), 9090);
+        assert_eq!(parsed.max_points, Config::default().max_points);
+        check(&[], None);
+    }
+
+    #[test]
+    fn bad_values_are_rejected_before_binding() {
+        check(&["--max-message-bytes", "10"], Some("max-message-bytes"));
+        check(&["--max-points", "0"], Some("max-points"));
+        check(&["--max-plan-time-s", "0"], Some("max-plan-time-s"));
+        check(&["--shutdown-grace-s", "NaN"], Some("shutdown-grace-s"));
+        check(
+            &[
+                "--listen",
+                "127.0.0.1:7000",
+                "--metrics-listen",
+                "127.0.0.1:7000",
+            ],
+            Some("metrics-listen"),
+        );
+        check(&["--log", "info,=="], Some("log"));
+        assert!(Config::try_parse_from(["grasp-server", "--listen", "nowhere"]).is_err());
+    }
+}

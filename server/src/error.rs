@@ -1,0 +1,60 @@
+//! Every way a call can fail, and the one place each becomes a `tonic::Status`.
+
+use grasp_proto::ConversionError;
+use tonic::{Code, Status};
+
+/// Why a call failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// A request field is malformed (the message names it).
+    #[error(transparent)]
+    Conversion(#[from] ConversionError),
+    /// The request names a gripper the catalogue lacks.
+    #[error("gripper.name: no gripper named {name:?} in this server's catalogue (known: {known})")]
+    UnknownGripper {
+        /// The name asked for.
+        name: String,
+        /// The names there are, comma-separated.
+        known: String,
+    },
+    /// The client's deadline had passed (or left no time to plan) when the call arrived.
+    #[error("the deadline had already passed when the request arrived")]
+    DeadlinePassed,
+    /// Every plan slot and queue place is taken.
+    #[error(
+        "server busy: {slots} plans running and {queued} waiting; retry with backoff or use another replica"
+    )]
+    Overloaded {
+        /// Plan slots.
+        slots: usize,
+        /// Queue places.
+        queued: usize,
+    },
+    /// The server is shutting down.
+    #[error("server is shutting down; retry on another replica")]
+    Draining,
+    /// The planner refused the request.
+    #[error(transparent)]
+    Plan(#[from] grasp_planner::PlanError),
+    /// A bug or a lost worker thread.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<ServiceError> for Status {
+    fn from(err: ServiceError) -> Self {
+        let code = match &err {
+            ServiceError::Conversion(_) => Code::InvalidArgument,
+            ServiceError::UnknownGripper { .. } => Code::NotFound,
+            ServiceError::DeadlinePassed => Code::DeadlineExceeded,
+            ServiceError::Overloaded { .. } => Code::ResourceExhausted,
+            ServiceError::Draining => Code::Unavailable,
+            ServiceError::Plan(grasp_planner::PlanError::LearnedUnavailable) => {
+                Code::FailedPrecondition
+            }
+            ServiceError::Plan(_) => Code::InvalidArgument,
+            ServiceError::Internal(_) => Code::Internal,
+        };
+        Status::new(code, err.to_string())
+    }
+}

@@ -1,0 +1,159 @@
+//! The grasp planning gRPC service (`grasp.v1.GraspPlanner`), as a library so that the
+//! `grasp-server` binary and the benchmark start the very same server.
+//!
+//! Handlers only convert and call `grasp_planner`; conversion errors become
+//! `INVALID_ARGUMENT` in `error.rs`. Around them: health (`grpc.health.v1`), reflection (v1
+//! and v1alpha), a tower layer for per-RPC metrics, `/metrics` `/live` `/ready` on an admin
+//! port, bounded work (message size, points, concurrent and queued plans) and graceful
+//! shutdown. The planner must never learn of any of this.
+
+pub mod admin;
+pub mod catalogue;
+pub mod config;
+pub mod error;
+pub mod metrics;
+pub mod service;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use anyhow::Context;
+use grasp_proto::v1::grasp_planner_server::GraspPlannerServer;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic_health::ServingStatus;
+
+pub use config::Config;
+use service::{GraspService, Shared};
+
+/// The addresses a started server is bound to.
+#[derive(Debug, Clone, Copy)]
+pub struct Bound {
+    /// gRPC.
+    pub grpc: SocketAddr,
+    /// Admin HTTP.
+    pub admin: SocketAddr,
+}
+
+/// Validates `config`, binds both ports, reports them through `on_bound`, and serves until
+/// `shutdown` resolves; then health turns NOT_SERVING, `/ready` 503, new plans UNAVAILABLE,
+/// and after the drain delay in-flight calls get the grace period to finish.
+pub async fn run(
+    config: Config,
+    on_bound: impl FnOnce(Bound),
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.validate()?;
+    let catalogue = catalogue::Catalogue::load(config.grippers_dir.as_deref())?;
+    let grpc_listener = TcpListener::bind(config.listen)
+        .await
+        .with_context(|| format!("binding --listen {}", config.listen))?;
+    let admin_listener = TcpListener::bind(config.metrics_listen)
+        .await
+        .with_context(|| format!("binding --metrics-listen {}", config.metrics_listen))?;
+    let bound = Bound {
+        grpc: grpc_listener.local_addr()?,
+        admin: admin_listener.local_addr()?,
+    };
+    tracing::info!(grpc = %bound.grpc, admin = %bound.admin, grippers = %catalogue.names(), plan_slots = config.plan_slots(), config = ?config, "grasp-server listening");
+
+    let shared = Arc::new(Shared::new(&config, catalogue));
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<GraspPlannerServer<GraspService>>()
+        .await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(grasp_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(grasp_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let planner = GraspPlannerServer::new(GraspService::new(shared.clone()))
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes);
+
+    let admin =
+        tokio::spawn(axum::serve(admin_listener, admin::router(shared.clone())).into_future());
+    on_bound(bound);
+
+    // Shutdown, step by step: announce NOT_SERVING, keep serving for the drain delay, then
+    // stop accepting and let in-flight calls finish within the grace period.
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let drain = {
+        let shared = shared.clone();
+        let health = health.clone();
+        let drain_delay = Duration::from_secs_f64(config.drain_delay_s);
+        async move {
+            shutdown.await;
+            tracing::info!(
+                drain_delay_s = drain_delay.as_secs_f64(),
+                "shutting down: health NOT_SERVING"
+            );
+            shared.draining.store(true, Ordering::Release);
+            health
+                .set_not_serving::<GraspPlannerServer<GraspService>>()
+                .await;
+            health
+                .set_service_status("", ServingStatus::NotServing)
+                .await;
+            tokio::time::sleep(drain_delay).await;
+            let _ = stop_tx.send(());
+        }
+    };
+    tokio::spawn(drain);
+    let serve = tonic::transport::Server::builder()
+        .layer(metrics::MetricsLayer::new(shared.metrics.clone()))
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(planner)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async {
+            let _ = stop_rx.await;
+        });
+    let mut serve = std::pin::pin!(serve);
+    let grace = Duration::from_secs_f64(config.shutdown_grace_s);
+    let result = tokio::select! {
+        r = &mut serve => r.context("gRPC server failed"),
+        () = async {
+            while !shared.draining.load(Ordering::Acquire) {
+                tokio::time::sleep(Duration::from_millis(20)).await;
+            }
+            tokio::time::sleep(Duration::from_secs_f64(config.drain_delay_s) + grace).await;
+        } => {
+            tracing::warn!(grace_s = grace.as_secs_f64(), "calls still open after the grace period; closing them");
+            Ok(())
+        }
+    };
+    admin.abort();
+    tracing::info!("grasp-server stopped");
+    result
+}
+
+/// Resolves on SIGTERM or Ctrl-C.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM; only Ctrl-C stops the server");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        () = ctrl_c => {}
+        () = term => {}
+    }
+}

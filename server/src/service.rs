@@ -1,0 +1,354 @@
+//! The `grasp.v1.GraspPlanner` handlers: convert, call the planner, convert back.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use grasp_planner::{Gripper, ObjectSurface, PlanRequest};
+use grasp_proto::v1::{self, grasp_planner_server::GraspPlanner, gripper_ref::Source};
+use grasp_proto::{convert, plan};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
+use tonic::{Request, Response, Status};
+
+use crate::catalogue::{Catalogue, DEFAULT_GRIPPER};
+use crate::config::Config;
+use crate::error::ServiceError;
+use crate::metrics::{Metrics, request_timeout};
+
+/// Grasps a stream may buffer ahead of a slow client before planning waits for it.
+const STREAM_BUFFER: usize = 16;
+/// The shortest time budget handed to the planner (it then returns what it has).
+const MIN_BUDGET_S: f64 = 1e-3;
+
+/// Time kept back from the client's deadline to encode and send the reply.
+fn reply_margin(remaining: Duration) -> Duration {
+    (remaining / 10).clamp(Duration::from_millis(2), Duration::from_millis(100))
+}
+
+/// A checked planning request holding its plan slot.
+#[derive(Debug)]
+pub struct Job {
+    request: v1::PlanGraspsRequest,
+    gripper: Arc<Gripper>,
+    plan: PlanRequest,
+    /// When the planner must stop: the client's deadline less the reply margin.
+    stop_at: Option<Instant>,
+    _slot: PlanSlot,
+}
+
+/// The permits of a running plan; keeps the in-flight gauge.
+#[derive(Debug)]
+struct PlanSlot {
+    _admission: OwnedSemaphorePermit,
+    _slot: OwnedSemaphorePermit,
+    metrics: Arc<Metrics>,
+}
+
+impl Drop for PlanSlot {
+    fn drop(&mut self) {
+        self.metrics.plans_in_flight.dec();
+    }
+}
+
+/// Tells a plan to stop when the call's future is dropped (the client went away or its
+/// deadline fired).
+struct CancelOnDrop(Arc<AtomicBool>);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+/// State shared by the handlers and the admin port.
+#[derive(Debug)]
+pub struct Shared {
+    /// The gripper catalogue.
+    pub catalogue: Catalogue,
+    /// The metrics.
+    pub metrics: Arc<Metrics>,
+    /// Set on shutdown: new plans are refused with UNAVAILABLE, `/ready` answers 503.
+    pub draining: AtomicBool,
+    /// Most points per cloud.
+    pub max_points: usize,
+    /// The longest plan.
+    pub max_plan_time: std::time::Duration,
+    /// One permit per plan that may run.
+    pub plan_slots: Arc<Semaphore>,
+    /// One permit per plan that may run or wait; none left means shed.
+    pub admission: Arc<Semaphore>,
+    slots: usize,
+    queued: usize,
+}
+
+impl Shared {
+    /// State for `config`.
+    #[must_use]
+    pub fn new(config: &Config, catalogue: Catalogue) -> Self {
+        let slots = config.plan_slots();
+        Self {
+            catalogue,
+            metrics: Arc::new(Metrics::new()),
+            draining: AtomicBool::new(false),
+            max_points: config.max_points,
+            max_plan_time: config.max_plan_time(),
+            plan_slots: Arc::new(Semaphore::new(slots)),
+            admission: Arc::new(Semaphore::new(slots + config.max_queued_plans)),
+            slots,
+            queued: config.max_queued_plans,
+        }
+    }
+
+    /// The gripper a request names or carries, under `field`.
+    pub fn resolve_gripper(
+        &self,
+        field: &str,
+        r: Option<&v1::GripperRef>,
+    ) -> Result<Arc<Gripper>, ServiceError> {
+        match r.and_then(|r| r.source.as_ref()) {
+            None => Err(convert::ConversionError::Missing {
+                field: field.to_owned(),
+            }
+            .into()),
+            Some(Source::Name(name)) => {
+                let name = if name.is_empty() {
+                    DEFAULT_GRIPPER
+                } else {
+                    name.as_str()
+                };
+                self.catalogue
+                    .get(name)
+                    .ok_or_else(|| ServiceError::UnknownGripper {
+                        name: name.to_owned(),
+                        known: self.catalogue.names(),
+                    })
+            }
+            Some(Source::Spec(spec)) => {
+                Ok(Arc::new(convert::gripper(&format!("{field}.spec"), spec)?))
+            }
+        }
+    }
+
+    /// Checks a planning request's cheap fields, then takes a plan slot: refused at once
+    /// while draining or when every slot and queue place is taken (no unbounded queue).
+    pub async fn admit(
+        &self,
+        request: Request<v1::PlanGraspsRequest>,
+    ) -> Result<Job, ServiceError> {
+        let received = Instant::now();
+        let timeout = request_timeout(request.metadata().as_ref());
+        let request = request.into_inner();
+        let gripper = self.resolve_gripper("gripper", request.gripper.as_ref())?;
+        let plan = plan::plan_request(&request)?;
+        if self.draining.load(Ordering::Acquire) {
+            self.metrics.shed("draining");
+            return Err(ServiceError::Draining);
+        }
+        let Ok(admission) = self.admission.clone().try_acquire_owned() else {
+            self.metrics.shed("overloaded");
+            return Err(ServiceError::Overloaded {
+                slots: self.slots,
+                queued: self.queued,
+            });
+        };
+        // Waiting is bounded by the queue length above and by the client's deadline (tonic
+        // drops this future when it fires).
+        let slot = self
+            .plan_slots
+            .clone()
+            .acquire_owned()
+            .await
+            .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        self.metrics.plans_in_flight.inc();
+        let stop_at = timeout.map(|t| received + t.saturating_sub(reply_margin(t)));
+        Ok(Job {
+            request,
+            gripper,
+            plan,
+            stop_at,
+            _slot: PlanSlot {
+                _admission: admission,
+                _slot: slot,
+                metrics: self.metrics.clone(),
+            },
+        })
+    }
+
+    /// Decodes the cloud, indexes it and plans; blocking (run on a blocking thread).
+    pub fn run(
+        &self,
+        job: Job,
+        on_grasp: &mut dyn FnMut(&grasp_planner::Grasp) -> bool,
+    ) -> Result<v1::PlanGraspsResponse, ServiceError> {
+        let Job {
+            request,
+            gripper,
+            mut plan,
+            stop_at,
+            _slot,
+        } = job;
+        let started = Instant::now();
+        let decoded = convert::decode_cloud(request.cloud.as_ref(), self.max_points)?;
+        let points = decoded.cloud.len();
+        let mut cloud = decoded.cloud;
+        if cloud.normals().is_none() {
+            cloud
+                .estimate_normals(decoded.normal_neighbours, decoded.viewpoint_m)
+                .map_err(|e| convert::ConversionError::Invalid {
+                    field: "cloud".into(),
+                    why: e.to_string(),
+                })?;
+        }
+        let surface = ObjectSurface::new(cloud).map_err(|e| convert::ConversionError::Invalid {
+            field: "cloud".into(),
+            why: e.to_string(),
+        })?;
+        let prepare_s = started.elapsed().as_secs_f64();
+        self.metrics.request_points.observe(points as f64);
+        self.metrics.prepare_seconds.observe(prepare_s);
+
+        // The budget is the tightest of the request's own, the server's cap and what is left
+        // of the client's deadline.
+        let mut budget = plan
+            .time_budget_s
+            .unwrap_or(f64::INFINITY)
+            .min(self.max_plan_time.as_secs_f64());
+        if let Some(stop_at) = stop_at {
+            budget = budget.min(
+                stop_at
+                    .saturating_duration_since(Instant::now())
+                    .as_secs_f64(),
+            );
+        }
+        plan.time_budget_s = Some(budget.max(MIN_BUDGET_S));
+        let result = grasp_planner::plan_streaming(&surface, &gripper, &plan, on_grasp)?;
+        self.metrics.isf_runs.inc_by(result.stats.isf_runs as u64);
+        self.metrics
+            .grasps_returned
+            .inc_by(result.grasps.len() as u64);
+        tracing::info!(
+            points,
+            gripper = gripper.name(),
+            grasps = result.grasps.len(),
+            isf_runs = result.stats.isf_runs,
+            prepare_ms = prepare_s * 1e3,
+            plan_ms = result.stats.elapsed_s * 1e3,
+            stop = ?result.stats.stop,
+            "planned"
+        );
+        Ok(plan::to_response(
+            &result,
+            &decoded.frame_id,
+            points,
+            prepare_s,
+        ))
+    }
+}
+
+/// The service.
+#[derive(Debug, Clone)]
+pub struct GraspService {
+    shared: Arc<Shared>,
+}
+
+impl GraspService {
+    /// A service over `shared`.
+    #[must_use]
+    pub fn new(shared: Arc<Shared>) -> Self {
+        Self { shared }
+    }
+}
+
+type GraspStream = tokio_stream::wrappers::ReceiverStream<Result<v1::StreamGraspsResponse, Status>>;
+
+#[tonic::async_trait]
+impl GraspPlanner for GraspService {
+    async fn plan_grasps(
+        &self,
+        request: Request<v1::PlanGraspsRequest>,
+    ) -> Result<Response<v1::PlanGraspsResponse>, Status> {
+        let job = self.shared.admit(request).await?;
+        let cancel = CancelOnDrop(Arc::new(AtomicBool::new(false)));
+        let cancelled = cancel.0.clone();
+        let shared = self.shared.clone();
+        let reply = tokio::task::spawn_blocking(move || {
+            shared.run(job, &mut |_| !cancelled.load(Ordering::Relaxed))
+        })
+        .await
+        .map_err(|e| ServiceError::Internal(format!("planning thread lost: {e}")))??;
+        drop(cancel);
+        Ok(Response::new(reply))
+    }
+
+    type StreamGraspsStream = GraspStream;
+
+    async fn stream_grasps(
+        &self,
+        request: Request<v1::PlanGraspsRequest>,
+    ) -> Result<Response<Self::StreamGraspsStream>, Status> {
+        let job = self.shared.admit(request).await?;
+        let (tx, rx) = tokio::sync::mpsc::channel(STREAM_BUFFER);
+        let shared = self.shared.clone();
+        tokio::task::spawn_blocking(move || {
+            let mut found = 0usize;
+            // A failed send means the client went away: stop planning.
+            let result = shared.run(job, &mut |g| {
+                found += 1;
+                let event = v1::stream_grasps_response::Event::Grasp(plan::to_grasp(found, g));
+                tx.blocking_send(Ok(v1::StreamGraspsResponse { event: Some(event) }))
+                    .is_ok()
+            });
+            let last = result
+                .map(|r| v1::StreamGraspsResponse {
+                    event: Some(v1::stream_grasps_response::Event::Result(r)),
+                })
+                .map_err(Status::from);
+            let _ = tx.blocking_send(last);
+        });
+        Ok(Response::new(tokio_stream::wrappers::ReceiverStream::new(
+            rx,
+        )))
+    }
+
+    async fn validate_gripper(
+        &self,
+        request: Request<v1::ValidateGripperRequest>,
+    ) -> Result<Response<v1::ValidateGripperResponse>, Status> {
+        let reply = match self
+            .shared
+            .resolve_gripper("gripper", request.get_ref().gripper.as_ref())
+        {
+            Ok(g) => v1::ValidateGripperResponse {
+                valid: true,
+                error: String::new(),
+                info: Some(convert::gripper_info(&g, false)),
+            },
+            // An invalid model is the answer to the question, not a failed call.
+            Err(ServiceError::Conversion(e @ convert::ConversionError::Gripper { .. })) => {
+                v1::ValidateGripperResponse {
+                    valid: false,
+                    error: e.to_string(),
+                    info: None,
+                }
+            }
+            Err(e) => return Err(e.into()),
+        };
+        Ok(Response::new(reply))
+    }
+
+    async fn list_grippers(
+        &self,
+        request: Request<v1::ListGrippersRequest>,
+    ) -> Result<Response<v1::ListGrippersResponse>, Status> {
+        let include_spec = request.get_ref().include_spec;
+        Ok(Response::new(v1::ListGrippersResponse {
+            grippers: self
+                .shared
+                .catalogue
+                .iter()
+                .map(|g| convert::gripper_info(g, include_spec))
+                .collect(),
+            default_gripper: DEFAULT_GRIPPER.to_owned(),
+        }))
+    }
+}
