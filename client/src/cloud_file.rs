@@ -179,7 +179,7 @@ pub fn write_ply(path: &Path, cloud: &PointCloud) -> std::io::Result<()> {
             "property float nx\nproperty float ny\nproperty float nz\n"
         )?;
     }
-    write!(out, "end_header\n")?;
+    writeln!(out, "end_header")?;
     for (i, p) in cloud.points().iter().enumerate() {
         for c in [p.x, p.y, p.z] {
             out.write_all(&c.to_le_bytes())?;

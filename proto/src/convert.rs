@@ -329,7 +329,7 @@ pub fn to_box3(b: &Aabb) -> v1::Box3 {
 }
 
 /// Structural conversion of a wire gripper spec (under `field`); `Gripper::new` validates the
-/// values. Unset vectors become zero so that validation names them ("jaw_axis must be a unit
+/// values. Unset vectors become zero so that validation names them ("`jaw_axis` must be a unit
 /// vector").
 pub fn gripper_spec(field: &str, s: &v1::GripperSpec) -> Result<GripperSpec, ConversionError> {
     let body = |path: String, b: &v1::Body| -> Result<BodySpec, ConversionError> {

@@ -226,7 +226,7 @@ mod tests {
                 r.approach = Some(v1::ApproachConstraint {
                     direction: v(0.0, 0.0, -2.0),
                     max_tilt_rad: None,
-                })
+                });
             },
             "approach.direction",
         );
@@ -235,7 +235,7 @@ mod tests {
                 r.approach = Some(v1::ApproachConstraint {
                     direction: None,
                     max_tilt_rad: Some(4.0),
-                })
+                });
             },
             "approach.max_tilt_rad",
         );
@@ -244,7 +244,7 @@ mod tests {
                 r.region = Some(v1::Box3 {
                     min_m: v(0.0, 0.0, 0.0),
                     max_m: v(1.0, -1.0, 1.0),
-                })
+                });
             },
             "region",
         );
@@ -253,7 +253,7 @@ mod tests {
                 r.workspace = Some(v1::Box3 {
                     min_m: None,
                     max_m: v(1.0, 1.0, 1.0),
-                })
+                });
             },
             "workspace.min_m",
         );
@@ -263,7 +263,7 @@ mod tests {
                     inner_min_m: v(0.0, 0.0, 0.0),
                     inner_max_m: v(1.0, 1.0, 1.0),
                     wall_thickness_m: 0.0,
-                })
+                });
             },
             "bin",
         );

@@ -35,7 +35,7 @@ pub struct Config {
     /// Plans running at once; 0 means one per CPU core.
     #[arg(long, env = "GRASP_MAX_CONCURRENT_PLANS", default_value_t = 0)]
     pub max_concurrent_plans: usize,
-    /// Plans that may wait for a slot; beyond these, requests are shed with RESOURCE_EXHAUSTED.
+    /// Plans that may wait for a slot; beyond these, requests are shed with `RESOURCE_EXHAUSTED`.
     #[arg(long, env = "GRASP_MAX_QUEUED_PLANS", default_value_t = 8)]
     pub max_queued_plans: usize,
     /// Longest a plan may run when the client sets no deadline or a longer one, seconds.
@@ -44,7 +44,7 @@ pub struct Config {
     /// Directory of extra gripper TOML files added to the built-in catalogue.
     #[arg(long, env = "GRASP_GRIPPERS_DIR")]
     pub grippers_dir: Option<PathBuf>,
-    /// After SIGTERM, how long to keep serving with health NOT_SERVING before refusing new
+    /// After SIGTERM, how long to keep serving with health `NOT_SERVING` before refusing new
     /// connections (lets load balancers notice), seconds.
     #[arg(long, env = "GRASP_DRAIN_DELAY_S", default_value_t = 0.0)]
     pub drain_delay_s: f64,
@@ -117,7 +117,7 @@ impl Config {
             ("drain-delay-s", self.drain_delay_s),
             ("shutdown-grace-s", self.shutdown_grace_s),
         ] {
-            if !(v.is_finite() && v >= 0.0 && v <= 3600.0) {
+            if !(v.is_finite() && (0.0..=3600.0).contains(&v)) {
                 return err(
                     flag,
                     v.to_string(),

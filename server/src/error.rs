@@ -44,15 +44,14 @@ pub enum ServiceError {
 impl From<ServiceError> for Status {
     fn from(err: ServiceError) -> Self {
         let code = match &err {
-            ServiceError::Conversion(_) => Code::InvalidArgument,
+            ServiceError::Plan(grasp_planner::PlanError::LearnedUnavailable) => {
+                Code::FailedPrecondition
+            }
+            ServiceError::Conversion(_) | ServiceError::Plan(_) => Code::InvalidArgument,
             ServiceError::UnknownGripper { .. } => Code::NotFound,
             ServiceError::DeadlinePassed => Code::DeadlineExceeded,
             ServiceError::Overloaded { .. } => Code::ResourceExhausted,
             ServiceError::Draining => Code::Unavailable,
-            ServiceError::Plan(grasp_planner::PlanError::LearnedUnavailable) => {
-                Code::FailedPrecondition
-            }
-            ServiceError::Plan(_) => Code::InvalidArgument,
             ServiceError::Internal(_) => Code::Internal,
         };
         Status::new(code, err.to_string())

@@ -38,7 +38,7 @@ pub struct Bound {
 }
 
 /// Validates `config`, binds both ports, reports them through `on_bound`, and serves until
-/// `shutdown` resolves; then health turns NOT_SERVING, `/ready` 503, new plans UNAVAILABLE,
+/// `shutdown` resolves; then health turns `NOT_SERVING`, `/ready` 503, new plans `UNAVAILABLE`,
 /// and after the drain delay in-flight calls get the grace period to finish.
 pub async fn run(
     config: Config,
@@ -80,7 +80,7 @@ pub async fn run(
         tokio::spawn(axum::serve(admin_listener, admin::router(shared.clone())).into_future());
     on_bound(bound);
 
-    // Shutdown, step by step: announce NOT_SERVING, keep serving for the drain delay, then
+    // Shutdown, step by step: announce `NOT_SERVING`, keep serving for the drain delay, then
     // stop accepting and let in-flight calls finish within the grace period.
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     let drain = {

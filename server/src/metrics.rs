@@ -137,7 +137,7 @@ impl Metrics {
         }
     }
 
-    /// The text exposition (OpenMetrics).
+    /// The text exposition (`OpenMetrics`).
     #[must_use]
     pub fn encode(&self) -> String {
         let mut out = String::new();
@@ -356,10 +356,10 @@ impl http_body::Body for RecordingBody {
     ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
         let this = self.project();
         let frame = this.inner.poll_frame(cx);
-        if let Poll::Ready(Some(Ok(f))) = &frame {
-            if let Some(code) = f.trailers_ref().and_then(|t| t.get("grpc-status")) {
-                this.recorder.code = Some(tonic::Code::from_bytes(code.as_bytes()));
-            }
+        if let Poll::Ready(Some(Ok(f))) = &frame
+            && let Some(code) = f.trailers_ref().and_then(|t| t.get("grpc-status"))
+        {
+            this.recorder.code = Some(tonic::Code::from_bytes(code.as_bytes()));
         }
         frame
     }

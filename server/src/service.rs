@@ -67,7 +67,7 @@ pub struct Shared {
     pub catalogue: Catalogue,
     /// The metrics.
     pub metrics: Arc<Metrics>,
-    /// Set on shutdown: new plans are refused with UNAVAILABLE, `/ready` answers 503.
+    /// Set on shutdown: new plans are refused with `UNAVAILABLE`, `/ready` answers 503.
     pub draining: AtomicBool,
     /// Most points per cloud.
     pub max_points: usize,

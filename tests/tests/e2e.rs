@@ -1,0 +1,907 @@
+//! End-to-end: the real `grasp-server` binary on 127.0.0.1:0, driven through `graspctl` and
+//! the client library. Every loop is bounded in count and time.
+
+// A panic is how a test reports.
+#![allow(
+    clippy::unwrap_used,
+    clippy::too_many_lines,
+    clippy::items_after_statements,
+    clippy::float_cmp
+)]
+
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::{SocketAddr, TcpStream};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use grasp_client::{ClientConfig, GraspClient, cloud_file};
+use grasp_planner::{ObjectSurface, PlanRequest, PointCloud};
+use grasp_proto::{convert, v1};
+use tonic::Code;
+
+/// Where cargo put this profile's binaries (`target/debug`), building the two we run.
+fn bin_dir() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let exe = std::env::current_exe().expect("test executable path");
+        let dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("target/<profile>")
+            .to_path_buf();
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.args([
+            "build",
+            "-p",
+            "grasp-server",
+            "-p",
+            "grasp-client",
+            "--bins",
+        ]);
+        // The test profile (optimised planner, same target/debug folder) unless the tests
+        // themselves run in release.
+        if dir.file_name().is_some_and(|n| n == "release") {
+            cmd.arg("--release");
+        } else {
+            cmd.args(["--profile", "test"]);
+        }
+        let status = cmd.status().expect("running cargo build");
+        assert!(
+            status.success(),
+            "building grasp-server and graspctl failed"
+        );
+        dir
+    })
+}
+
+/// A running server process; killed on drop.
+struct Server {
+    child: Child,
+    grpc: SocketAddr,
+    admin: SocketAddr,
+}
+
+impl Server {
+    fn start(extra: &[&str]) -> Self {
+        let mut child = Command::new(bin_dir().join("grasp-server"))
+            .args([
+                "--listen",
+                "127.0.0.1:0",
+                "--metrics-listen",
+                "127.0.0.1:0",
+                "--log",
+                "warn",
+            ])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("starting grasp-server");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("stdout"))
+            .read_line(&mut line)
+            .expect("reading the listening line");
+        let addr = |key: &str| -> SocketAddr {
+            line.split_whitespace()
+                .find_map(|w| w.strip_prefix(key))
+                .and_then(|a| a.parse().ok())
+                .unwrap_or_else(|| panic!("no {key} in {line:?}"))
+        };
+        Self {
+            grpc: addr("grpc="),
+            admin: addr("admin="),
+            child,
+        }
+    }
+
+    fn endpoint(&self) -> String {
+        format!("http://{}", self.grpc)
+    }
+
+    async fn client(&self) -> GraspClient {
+        let config = ClientConfig {
+            endpoints: vec![self.endpoint()],
+            ..ClientConfig::default()
+        };
+        GraspClient::connect(&config).await.expect("connecting")
+    }
+
+    fn terminate(&self) {
+        let ok = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(ok.success());
+    }
+
+    /// Waits (bounded) for the process to exit, returning whether it exited cleanly.
+    fn wait_exit(&mut self, limit: Duration) -> bool {
+        let start = Instant::now();
+        while start.elapsed() < limit {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return status.success();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        panic!("server did not exit within {limit:?}");
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// One part in the simulated bin, scanned by both cameras: a real sim scene, merged cloud
+/// with normals, base frame.
+fn sim_cloud() -> &'static PointCloud {
+    static CLOUD: OnceLock<PointCloud> = OnceLock::new();
+    CLOUD.get_or_init(|| {
+        let config = grasp_sim::SceneConfig::new(grasp_sim::Preset::Single, 3);
+        grasp_sim::generate_scene(&config).expect("sim scene").cloud
+    })
+}
+
+/// A small exact pin (for the load and bad-input tests, where the plan itself is not the point).
+fn pin_cloud() -> PointCloud {
+    let pin = grasp_planner::synthetic::cylinder(0.01, 0.08, 0.002, false);
+    let down = grasp_planner::math::Pose::from_parts(
+        nalgebra::Translation3::new(0.0, 0.0, 0.0),
+        nalgebra::UnitQuaternion::identity(),
+    );
+    grasp_planner::synthetic::transformed(&pin, &down)
+}
+
+fn plan_request(
+    cloud: &PointCloud,
+    max_grasps: u32,
+    max_isf_runs: u32,
+    seed: u64,
+) -> v1::PlanGraspsRequest {
+    v1::PlanGraspsRequest {
+        cloud: Some(convert::encode_cloud(cloud, "base")),
+        gripper: Some(v1::GripperRef {
+            source: Some(v1::gripper_ref::Source::Name("default".into())),
+        }),
+        max_grasps,
+        max_isf_runs,
+        seed,
+        ..Default::default()
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    std::env::temp_dir().join(format!("grasp-e2e-{}-{name}", std::process::id()))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn grasps_over_grpc_match_an_in_process_plan() {
+    let server = Server::start(&["--max-plan-time-s", "300"]);
+    let sim = check_matches_in_process(&server, sim_cloud(), "sim").await;
+    let pin = check_matches_in_process(&server, &pin_cloud(), "pin").await;
+    assert!(
+        pin > 0,
+        "the exact pin yields grasps (the sim scene gave {sim})"
+    );
+}
+
+/// Plans `cloud` in-process, through graspctl (from a PLY file) and through the library
+/// (unary and streaming) with the same seed and run budget; all must agree. Returns the
+/// number of grasps.
+async fn check_matches_in_process(server: &Server, cloud: &PointCloud, name: &str) -> usize {
+    let cloud = cloud.clone();
+    let (n, runs, seed) = (5usize, 24usize, 7u64);
+    let request = PlanRequest {
+        max_grasps: n,
+        max_isf_runs: runs,
+        seed,
+        ..PlanRequest::default()
+    };
+    let gripper = grasp_planner::catalogue::builtin("default").expect("default gripper");
+    let expected = grasp_planner::plan(
+        &ObjectSurface::new(cloud.clone()).expect("surface"),
+        &gripper,
+        &request,
+    )
+    .expect("plan");
+
+    // Through graspctl, from a PLY file the way an integrator would.
+    let ply = tmp(&format!("{name}.ply"));
+    let png = tmp(&format!("{name}.png"));
+    cloud_file::write_ply(&ply, &cloud).expect("writing ply");
+    let out = Command::new(bin_dir().join("graspctl"))
+        .args([
+            "--endpoint",
+            &server.endpoint(),
+            "--deadline-s",
+            "300",
+            "--json",
+            "plan",
+            "--gripper",
+            "default",
+        ])
+        .args([
+            "--n",
+            &n.to_string(),
+            "--seed",
+            &seed.to_string(),
+            "--max-isf-runs",
+            &runs.to_string(),
+        ])
+        .arg("--cloud")
+        .arg(&ply)
+        .arg("--png")
+        .arg(&png)
+        .output()
+        .expect("running graspctl");
+    assert!(
+        out.status.success(),
+        "graspctl failed: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&out.stdout).expect("graspctl --json prints JSON");
+    let grasps = json["grasps"].as_array().expect("grasps");
+    assert_eq!(grasps.len(), expected.grasps.len());
+    for (got, want) in grasps.iter().zip(&expected.grasps) {
+        let p: Vec<f64> = got["scene_from_tool"]["position_m"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|v| v.as_f64().unwrap())
+            .collect();
+        let t = want.scene_from_tool.translation.vector;
+        assert!(
+            (p[0] - t.x).abs() + (p[1] - t.y).abs() + (p[2] - t.z).abs() < 1e-9,
+            "{p:?} vs {t:?}"
+        );
+        assert!((got["width_m"].as_f64().unwrap() - want.width_m).abs() < 1e-12);
+        assert!((got["score"].as_f64().unwrap() - want.score).abs() < 1e-12);
+    }
+    assert!(
+        std::fs::metadata(&png).is_ok_and(|m| m.len() > 100),
+        "--png wrote an image"
+    );
+    let table = Command::new(bin_dir().join("graspctl"))
+        .args([
+            "--endpoint",
+            &server.endpoint(),
+            "plan",
+            "--n",
+            "2",
+            "--max-isf-runs",
+            "20",
+            "--cloud",
+        ])
+        .arg(&ply)
+        .output()
+        .expect("graspctl table");
+    assert!(
+        String::from_utf8_lossy(&table.stdout).contains("rank"),
+        "table header"
+    );
+
+    // Through the library: unary, then streaming (each grasp as found, then the same ranking).
+    let client = server
+        .client()
+        .await
+        .with_deadline(Duration::from_secs(300));
+    let wire = plan_request(&cloud, n as u32, runs as u32, seed);
+    let reply = client.plan(wire.clone()).await.expect("PlanGrasps");
+    assert_eq!(reply.frame_id, "base");
+    assert_eq!(reply.grasps.len(), expected.grasps.len());
+    for (i, (got, want)) in reply.grasps.iter().zip(&expected.grasps).enumerate() {
+        assert_eq!(got.rank as usize, i + 1);
+        let pose = convert::pose("grasp", got.scene_from_tool.as_ref().unwrap()).unwrap();
+        assert!((pose.to_homogeneous() - want.scene_from_tool.to_homogeneous()).norm() < 1e-9);
+        assert!((got.fitting_error - want.fitting_error).abs() < 1e-12);
+    }
+    let stats = reply.stats.expect("stats");
+    assert_eq!(stats.points as usize, cloud.len());
+    assert_eq!(stats.isf_runs as usize, expected.stats.isf_runs);
+
+    let mut stream = client.stream(wire).await.expect("StreamGrasps");
+    let (mut progress, mut result) = (0, None);
+    while let Some(msg) = stream.message().await.expect("stream message") {
+        match msg.event.expect("event") {
+            v1::stream_grasps_response::Event::Grasp(_) => progress += 1,
+            v1::stream_grasps_response::Event::Result(r) => result = Some(r),
+        }
+    }
+    let result = result.expect("the stream ends with the ranked result");
+    assert!(
+        progress >= result.grasps.len(),
+        "every returned grasp was streamed as found"
+    );
+    assert_eq!(result.grasps, reply.grasps);
+    let _ = std::fs::remove_file(ply);
+    let _ = std::fs::remove_file(png);
+    expected.grasps.len()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_v1_and_v1alpha_list_the_service() {
+    use tokio_stream::StreamExt;
+    let server = Server::start(&[]);
+    let channel = tonic::transport::Endpoint::from_shared(server.endpoint())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+
+    use tonic_reflection::pb::v1 as r1;
+    let req = r1::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(r1::server_reflection_request::MessageRequest::ListServices(
+            String::new(),
+        )),
+    };
+    let mut client = r1::server_reflection_client::ServerReflectionClient::new(channel.clone());
+    let mut replies = client
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.next().await.expect("a reply").unwrap();
+    let Some(r1::server_reflection_response::MessageResponse::ListServicesResponse(list)) =
+        reply.message_response
+    else {
+        panic!("unexpected reply {reply:?}");
+    };
+    let names: Vec<_> = list.service.iter().map(|s| s.name.as_str()).collect();
+    assert!(names.contains(&"grasp.v1.GraspPlanner"), "{names:?}");
+    assert!(names.contains(&"grpc.health.v1.Health"), "{names:?}");
+
+    use tonic_reflection::pb::v1alpha as ra;
+    let req = ra::ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(
+            ra::server_reflection_request::MessageRequest::FileContainingSymbol(
+                "grasp.v1.GraspPlanner".into(),
+            ),
+        ),
+    };
+    let mut client = ra::server_reflection_client::ServerReflectionClient::new(channel);
+    let mut replies = client
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let reply = replies.next().await.expect("a reply").unwrap();
+    assert!(
+        matches!(reply.message_response, Some(ra::server_reflection_response::MessageResponse::FileDescriptorResponse(ref f)) if !f.file_descriptor_proto.is_empty()),
+        "{reply:?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_turns_not_serving_on_sigterm_and_the_server_exits() {
+    use tonic_health::pb::health_check_response::ServingStatus;
+    let mut server = Server::start(&["--drain-delay-s", "0.5", "--shutdown-grace-s", "1"]);
+    let client = server.client().await;
+    assert_eq!(client.health("").await.unwrap(), ServingStatus::Serving);
+    assert_eq!(
+        client.health(grasp_proto::SERVICE_NAME).await.unwrap(),
+        ServingStatus::Serving
+    );
+    let out = Command::new(bin_dir().join("graspctl"))
+        .args(["--endpoint", &server.endpoint(), "health"])
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    assert_eq!(String::from_utf8_lossy(&out.stdout).trim(), "SERVING");
+    assert_eq!(http_get(server.admin, "/ready").0, 200);
+
+    let channel = tonic::transport::Endpoint::from_shared(server.endpoint())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let req = tonic_health::pb::HealthCheckRequest {
+        service: grasp_proto::SERVICE_NAME.into(),
+    };
+    let mut watch = health.watch(req).await.unwrap().into_inner();
+    assert_eq!(
+        watch.message().await.unwrap().unwrap().status,
+        ServingStatus::Serving as i32
+    );
+    server.terminate();
+    let next = tokio::time::timeout(Duration::from_secs(5), watch.message())
+        .await
+        .expect("a status change")
+        .unwrap()
+        .unwrap();
+    assert_eq!(next.status, ServingStatus::NotServing as i32);
+    // During the drain delay: still answering, but not serving and not ready; plans refused.
+    assert_eq!(client.health("").await.unwrap(), ServingStatus::NotServing);
+    assert_eq!(http_get(server.admin, "/ready").0, 503);
+    let err = client
+        .plan(plan_request(&pin_cloud(), 1, 5, 0))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, grasp_client::ClientError::Status(ref s) if s.code() == Code::Unavailable),
+        "{err}"
+    );
+    assert!(
+        server.wait_exit(Duration::from_secs(10)),
+        "clean exit after SIGTERM"
+    );
+}
+
+/// A minimal HTTP/1.1 GET (the admin port speaks HTTP/1.1): status code and body.
+fn http_get(addr: SocketAddr, path: &str) -> (u16, String) {
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let body = text
+        .split_once("\r\n\r\n")
+        .map_or(String::new(), |(_, b)| b.to_owned());
+    (code, body)
+}
+
+/// Parses the text exposition: every sample line is `name{labels} value`; returns the value
+/// of the sample whose name-and-labels start with `series` and contain every `labels` entry.
+fn metric(text: &str, series: &str, labels: &[&str]) -> Option<f64> {
+    assert!(
+        text.trim_end().ends_with("# EOF"),
+        "OpenMetrics text ends with # EOF"
+    );
+    let mut found = None;
+    for line in text
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.is_empty())
+    {
+        let (key, value) = line
+            .rsplit_once(' ')
+            .unwrap_or_else(|| panic!("bad sample line {line:?}"));
+        let value: f64 = value
+            .parse()
+            .unwrap_or_else(|_| panic!("bad value in {line:?}"));
+        let name = key.split('{').next().unwrap();
+        assert!(
+            name.chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == ':'),
+            "bad metric name in {line:?}"
+        );
+        if (key == series || key.starts_with(&format!("{series}{{")))
+            && labels.iter().all(|l| key.contains(l))
+        {
+            found = Some(value);
+        }
+    }
+    found
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_parse_and_move_after_calls() {
+    let server = Server::start(&[]);
+    assert_eq!(http_get(server.admin, "/live").0, 200);
+    let (code, before) = http_get(server.admin, "/metrics");
+    assert_eq!(code, 200);
+    let ok_lists = ["grpc_method=\"ListGrippers\"", "grpc_code=\"OK\""];
+    let before_lists = metric(&before, "grpc_server_handled_total", &ok_lists).unwrap_or(0.0);
+    let client = server.client().await;
+    let list = client.list_grippers(false).await.unwrap();
+    assert_eq!(list.default_gripper, "default");
+    assert_eq!(
+        list.grippers
+            .iter()
+            .map(|g| g.name.as_str())
+            .collect::<Vec<_>>(),
+        ["default", "flat"]
+    );
+    let reply = client
+        .plan(plan_request(&pin_cloud(), 2, 20, 1))
+        .await
+        .unwrap();
+    let err = client
+        .plan(v1::PlanGraspsRequest::default())
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(err, grasp_client::ClientError::Status(ref s) if s.code() == Code::InvalidArgument)
+    );
+    // The reply is recorded once its body is done; give the server a moment (bounded).
+    let start = Instant::now();
+    let after = loop {
+        let (_, text) = http_get(server.admin, "/metrics");
+        if metric(
+            &text,
+            "grpc_server_handled_total",
+            &["PlanGrasps", "INVALID_ARGUMENT"],
+        )
+        .is_some()
+            || start.elapsed() > Duration::from_secs(3)
+        {
+            break text;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(
+        metric(&after, "grpc_server_handled_total", &ok_lists),
+        Some(before_lists + 1.0)
+    );
+    assert_eq!(
+        metric(
+            &after,
+            "grpc_server_handled_total",
+            &["PlanGrasps", "grpc_code=\"OK\""]
+        ),
+        Some(1.0)
+    );
+    assert_eq!(
+        metric(
+            &after,
+            "grpc_server_handled_total",
+            &["PlanGrasps", "INVALID_ARGUMENT"]
+        ),
+        Some(1.0)
+    );
+    assert!(
+        metric(
+            &after,
+            "grpc_server_handling_seconds_count",
+            &["PlanGrasps"]
+        )
+        .is_some_and(|c| c >= 2.0)
+    );
+    let runs = reply.stats.unwrap().isf_runs;
+    assert_eq!(
+        metric(&after, "grasp_isf_runs_total", &[]),
+        Some(f64::from(runs))
+    );
+    assert_eq!(
+        metric(&after, "grasp_grasps_returned_total", &[]),
+        Some(reply.grasps.len() as f64)
+    );
+    assert_eq!(metric(&after, "grasp_request_points_count", &[]), Some(1.0));
+    assert_eq!(metric(&after, "grasp_plans_in_flight", &[]), Some(0.0));
+}
+
+/// One unary gRPC call over raw HTTP/2: the status code and message it ends with.
+async fn raw_call(
+    addr: SocketAddr,
+    path: &str,
+    timeout: &str,
+    message: &impl prost::Message,
+) -> (Code, String) {
+    let tcp = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let (mut h2, connection) = h2::client::handshake(tcp).await.unwrap();
+    tokio::spawn(connection);
+    let request = http::Request::post(format!("http://{addr}{path}"))
+        .header("content-type", "application/grpc")
+        .header("te", "trailers")
+        .header("grpc-timeout", timeout)
+        .body(())
+        .unwrap();
+    let (reply, mut send) = h2.send_request(request, false).unwrap();
+    let body = message.encode_to_vec();
+    let mut frame = Vec::with_capacity(5 + body.len());
+    frame.push(0);
+    frame.extend_from_slice(&u32::try_from(body.len()).unwrap().to_be_bytes());
+    frame.extend_from_slice(&body);
+    send.send_data(bytes::Bytes::from(frame), true).unwrap();
+    let reply = tokio::time::timeout(Duration::from_secs(10), reply)
+        .await
+        .expect("a reply")
+        .unwrap();
+    let status = |h: &http::HeaderMap| {
+        h.get("grpc-status").map(|c| {
+            (
+                Code::from_bytes(c.as_bytes()),
+                h.get("grpc-message")
+                    .map_or(String::new(), |m| m.to_str().unwrap_or("").to_owned()),
+            )
+        })
+    };
+    if let Some(s) = status(reply.headers()) {
+        return s;
+    }
+    let mut body = reply.into_body();
+    while let Some(chunk) = body.data().await {
+        let chunk = chunk.unwrap();
+        let _ = body.flow_control().release_capacity(chunk.len());
+    }
+    let trailers = body.trailers().await.unwrap().expect("trailers");
+    status(&trailers).expect("grpc-status")
+}
+
+/// One bad input: what to send, with what deadline, and the status it must get.
+struct Bad {
+    what: &'static str,
+    request: v1::PlanGraspsRequest,
+    deadline: Duration,
+    code: Code,
+    message: &'static str,
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_inputs_get_the_right_status_and_the_server_keeps_serving() {
+    let max_points = 2000usize;
+    let server = Server::start(&["--max-points", &max_points.to_string()]);
+    let client = server.client().await;
+    let good = || {
+        plan_request(
+            &grasp_planner::synthetic::cylinder(0.01, 0.02, 0.004, false),
+            1,
+            5,
+            0,
+        )
+    };
+    let edit = |f: &dyn Fn(&mut v1::PlanGraspsRequest)| {
+        let mut r = good();
+        f(&mut r);
+        r
+    };
+    let cloud = |f: &dyn Fn(&mut v1::PointCloud)| edit(&|r| f(r.cloud.as_mut().unwrap()));
+    let second = Duration::from_secs(10);
+    let mut bad_gripper =
+        convert::to_gripper_spec(grasp_planner::catalogue::builtin("default").unwrap().spec());
+    bad_gripper.d_min_m = 0.04;
+    let cases = [
+        Bad {
+            what: "no cloud",
+            request: edit(&|r| r.cloud = None),
+            deadline: second,
+            code: Code::InvalidArgument,
+            message: "cloud is required",
+        },
+        Bad {
+            what: "empty cloud",
+            request: cloud(&|c| {
+                c.xyz.clear();
+                c.normals.clear();
+                c.count = 0;
+            }),
+            deadline: second,
+            code: Code::InvalidArgument,
+            message: "empty",
+        },
+        Bad {
+            what: "NaN point",
+            request: cloud(&|c| c.xyz[4..8].copy_from_slice(&f32::NAN.to_le_bytes())),
+            deadline: second,
+            code: Code::InvalidArgument,
+            message: "cloud.xyz",
+        },
+        Bad {
+            what: "xyz not a multiple of 12",
+            request: cloud(&|c| {
+                c.xyz.pop();
+            }),
+            deadline: second,
+            code: Code::InvalidArgument,
+            message: "cloud.xyz",
+        },
+        Bad {
+            what: "10x the point limit",
+            request: plan_request(
+                &grasp_planner::synthetic::cuboid([0.05, 0.05, 0.05], 0.0015),
+                1,
+                5,
+                0,
+            ),
+            deadline: second,
+            code: Code::InvalidArgument,
+            message: "limit of 2000",
+        },
+        Bad {
+            what: "unknown gripper",
+            request: edit(&|r| {
+                r.gripper = Some(v1::GripperRef {
+                    source: Some(v1::gripper_ref::Source::Name("octopus".into())),
+                });
+            }),
+            deadline: second,
+            code: Code::NotFound,
+            message: "octopus",
+        },
+        Bad {
+            what: "d_min > d_max",
+            request: edit(&|r| {
+                r.gripper = Some(v1::GripperRef {
+                    source: Some(v1::gripper_ref::Source::Spec(bad_gripper.clone())),
+                });
+            }),
+            deadline: second,
+            code: Code::InvalidArgument,
+            message: "gripper.spec: width limits contradict",
+        },
+        Bad {
+            what: "learned mode",
+            request: edit(&|r| r.mode = v1::Mode::Learned.into()),
+            deadline: second,
+            code: Code::FailedPrecondition,
+            message: "learned",
+        },
+        Bad {
+            what: "NaN time budget",
+            request: edit(&|r| r.time_budget_s = f64::NAN),
+            deadline: second,
+            code: Code::InvalidArgument,
+            message: "time_budget_s",
+        },
+    ];
+    for case in cases {
+        let points = case.request.cloud.as_ref().map_or(0, |c| c.xyz.len() / 12);
+        if case.what == "10x the point limit" {
+            assert!(points >= 10 * max_points, "{points} points");
+        }
+        let err = client
+            .clone()
+            .with_deadline(case.deadline)
+            .plan(case.request)
+            .await
+            .expect_err(case.what);
+        let grasp_client::ClientError::Status(status) = err else {
+            panic!("{}: {err}", case.what)
+        };
+        assert_eq!(
+            status.code(),
+            case.code,
+            "{}: {}",
+            case.what,
+            status.message()
+        );
+        assert!(
+            status.message().contains(case.message),
+            "{}: {:?} lacks {:?}",
+            case.what,
+            status.message(),
+            case.message
+        );
+    }
+    // A deadline that has already passed. A tonic client enforces its deadline locally
+    // (failing with CANCELLED before sending), so send the call as raw HTTP/2 with the
+    // `grpc-timeout` a late client would send.
+    let (code, message) = raw_call(
+        server.grpc,
+        "/grasp.v1.GraspPlanner/PlanGrasps",
+        "1n",
+        &good(),
+    )
+    .await;
+    assert_eq!(code, Code::DeadlineExceeded, "{message}");
+    assert!(message.contains("deadline"), "{message}");
+    let (code, _) = raw_call(
+        server.grpc,
+        "/grasp.v1.GraspPlanner/ListGrippers",
+        "5S",
+        &v1::ListGrippersRequest::default(),
+    )
+    .await;
+    assert_eq!(
+        code,
+        Code::Ok,
+        "the raw client works when the deadline has not passed"
+    );
+
+    // The invalid gripper is a normal answer from ValidateGripper, and graspctl says so.
+    let reply = client
+        .validate_gripper(v1::GripperRef {
+            source: Some(v1::gripper_ref::Source::Spec(bad_gripper)),
+        })
+        .await
+        .unwrap();
+    assert!(!reply.valid && reply.error.contains("d_min_m"), "{reply:?}");
+    let toml_path = tmp("bad.toml");
+    let mut spec = grasp_planner::catalogue::builtin("flat")
+        .unwrap()
+        .spec()
+        .clone();
+    spec.d_max_m = 0.001;
+    std::fs::write(&toml_path, toml::to_string(&spec).unwrap()).unwrap();
+    let out = Command::new(bin_dir().join("graspctl"))
+        .args(["--endpoint", &server.endpoint(), "validate"])
+        .arg(&toml_path)
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stdout).starts_with("invalid: gripper.spec: width limits")
+    );
+    spec.d_max_m = 0.05;
+    std::fs::write(&toml_path, toml::to_string(&spec).unwrap()).unwrap();
+    let out = Command::new(bin_dir().join("graspctl"))
+        .args(["--endpoint", &server.endpoint(), "validate"])
+        .arg(&toml_path)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let _ = std::fs::remove_file(toml_path);
+    let out = Command::new(bin_dir().join("graspctl"))
+        .args(["--endpoint", &server.endpoint(), "grippers"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stdout).contains("flat"));
+    // Still serving.
+    let reply = client
+        .plan(good())
+        .await
+        .expect("a good request after the bad ones");
+    assert!(reply.stats.is_some());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn thirty_two_clients_at_once_get_answers_or_clean_shedding() {
+    let server = Server::start(&["--max-concurrent-plans", "2", "--max-queued-plans", "4"]);
+    let request = plan_request(&pin_cloud(), 2, 15, 3);
+    let mut tasks = Vec::new();
+    for _ in 0..32 {
+        let (endpoint, request) = (server.endpoint(), request.clone());
+        tasks.push(tokio::spawn(async move {
+            let config = ClientConfig {
+                endpoints: vec![endpoint],
+                deadline: Duration::from_secs(30),
+                ..ClientConfig::default()
+            };
+            let client = GraspClient::connect(&config).await.expect("connect");
+            client.plan(request).await
+        }));
+    }
+    let (mut ok, mut shed) = (0, 0);
+    for t in tasks {
+        match tokio::time::timeout(Duration::from_secs(60), t)
+            .await
+            .expect("bounded")
+            .expect("task")
+        {
+            Ok(reply) => {
+                assert!(reply.stats.is_some());
+                ok += 1;
+            }
+            Err(grasp_client::ClientError::Status(s))
+                if matches!(s.code(), Code::ResourceExhausted | Code::Unavailable) =>
+            {
+                assert!(
+                    s.message().contains("busy") || s.message().contains("shutting down"),
+                    "{}",
+                    s.message()
+                );
+                shed += 1;
+            }
+            Err(e) => panic!("neither an answer nor clean shedding: {e}"),
+        }
+    }
+    assert_eq!(ok + shed, 32);
+    assert!(
+        ok >= 6,
+        "slots plus queue places are served ({ok} ok, {shed} shed)"
+    );
+    let (_, text) = http_get(server.admin, "/metrics");
+    assert_eq!(
+        metric(&text, "grasp_plans_shed_total", &["overloaded"]).unwrap_or(0.0),
+        f64::from(shed)
+    );
+    assert!(
+        server.client().await.plan(request).await.is_ok(),
+        "still serving after the burst"
+    );
+}
