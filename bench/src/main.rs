@@ -2,6 +2,7 @@
 //! with `--json`). Every workload is generated from a seed, so runs are comparable.
 
 mod isf;
+mod serve;
 
 use clap::{Parser, Subcommand};
 
@@ -16,10 +17,14 @@ struct Cli {
 enum Command {
     /// Single ISF runs from perturbed starts on seeded synthetic objects, and KD-tree build time.
     Isf(isf::Args),
+    /// End-to-end PlanGrasps latency over gRPC on loopback for heavy scenes, and the
+    /// decode + KD-tree floor measured in the same run.
+    Serve(serve::Args),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Isf(args) => isf::run(&args),
+        Command::Serve(args) => serve::run(&args),
     }
 }

@@ -9,7 +9,7 @@
 //! each sweep is the hull of the corners at the two ends.
 
 use nalgebra::{Isometry3, Point3 as P3};
-use parry3d::query::{PointQuery, intersection_test};
+use parry3d::query::intersection_test;
 use parry3d::shape::{ConvexPolyhedron, Cuboid};
 
 use crate::gripper::{Body, Gripper};
@@ -71,6 +71,34 @@ impl BinSpec {
     }
 }
 
+/// One pick's motion: approach at the open width, then close to the contact width.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pick {
+    /// The grasp pose.
+    pub scene_from_tool: Pose,
+    /// Jaw width during the approach, metres.
+    pub open_width_m: Real,
+    /// Jaw width at contact, metres.
+    pub contact_width_m: Real,
+    /// Length of the approach, back along the tool's approach axis, metres.
+    pub pregrasp_offset_m: Real,
+}
+
+/// What a pick must not hit: the scene cloud and, if declared, the bin.
+#[derive(Debug, Clone, Copy)]
+pub struct Obstacles<'a> {
+    /// The cloud's points.
+    pub cloud: &'a [nalgebra::Point3<f32>],
+    /// Their KD-tree.
+    pub index: &'a PointIndex,
+    /// Points not to count (e.g. the declared bin's own surfaces, checked exactly instead).
+    pub ignore: Option<&'a [bool]>,
+    /// The bin.
+    pub bin: Option<&'a BinSpec>,
+    /// Cloud points tolerated inside the gripper (sensor noise at the contacts).
+    pub max_points: usize,
+}
+
 /// What a checked motion hit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Hit {
@@ -84,10 +112,15 @@ pub enum Hit {
 }
 
 /// The gripper's bodies as corner sets in the tool frame, with each one's jaw motion.
+///
+/// For the approach, each finger's contact surface counts as a solid too (its convex hull):
+/// a curved fingertip's flanks reach inward of its body, so an opening that clears the bodies
+/// may still land the tips on a part wider than the groove. At the grasp the part sits in the
+/// groove, so the closing sweep uses the bodies alone.
 #[derive(Debug, Clone)]
 pub struct GripperGeometry {
-    /// `(corners at the reference width, motion per metre of width)`.
-    bodies: Vec<(Vec<Point3>, Vector3)>,
+    /// `(corners at the reference width, motion per metre of width, approach only)`.
+    bodies: Vec<(Vec<Point3>, Vector3, bool)>,
     d0: Real,
     approach: Vector3,
 }
@@ -96,13 +129,20 @@ impl GripperGeometry {
     /// The collision geometry of a validated gripper.
     #[must_use]
     pub fn new(gripper: &Gripper) -> Self {
-        let mut bodies: Vec<(Vec<Point3>, Vector3)> = gripper
+        let mut bodies: Vec<(Vec<Point3>, Vector3, bool)> = gripper
             .palm()
             .iter()
-            .map(|b| (corners(b), Vector3::zeros()))
+            .map(|b| (corners(b), Vector3::zeros(), false))
             .collect();
-        for f in gripper.fingers() {
-            bodies.extend(f.bodies.iter().map(|b| (corners(b), f.motion)));
+        for (j, f) in gripper.fingers().iter().enumerate() {
+            bodies.extend(f.bodies.iter().map(|b| (corners(b), f.motion, false)));
+            let tip: Vec<Point3> = gripper
+                .surface()
+                .iter()
+                .filter(|s| s.finger == j)
+                .map(|s| s.p)
+                .collect();
+            bodies.push((support_points(&tip), f.motion, true));
         }
         Self {
             bodies,
@@ -111,49 +151,41 @@ impl GripperGeometry {
         }
     }
 
-    /// Checks a pick: approach at `open_width_m` from `pregrasp_offset_m` back along the
-    /// approach axis to `scene_from_tool`, then closing to `contact_width_m`. At most
-    /// `max_points` cloud points may lie inside (sensor noise at the contact).
-    #[allow(clippy::too_many_arguments)]
-    pub fn check_pick(
-        &self,
-        scene_from_tool: &Pose,
-        open_width_m: Real,
-        contact_width_m: Real,
-        pregrasp_offset_m: Real,
-        cloud: &[nalgebra::Point3<f32>],
-        index: &PointIndex,
-        bin: Option<&BinSpec>,
-        max_points: usize,
-    ) -> Result<(), Hit> {
-        let pose32: Isometry3<f32> = nalgebra::convert(*scene_from_tool);
-        let back = -self.approach * pregrasp_offset_m;
-        let bin_boxes = bin.map(BinSpec::boxes).unwrap_or_default();
+    /// Checks a pick: the approach at `open_width_m` from `pregrasp_offset_m` back along the
+    /// approach axis to `scene_from_tool`, then the closing to `contact_width_m`.
+    pub fn check_pick(&self, pick: &Pick, obstacles: &Obstacles) -> Result<(), Hit> {
+        let pose32: Isometry3<f32> = nalgebra::convert(pick.scene_from_tool);
+        let back = -self.approach * pick.pregrasp_offset_m;
+        let bin_boxes = obstacles.bin.map(BinSpec::boxes).unwrap_or_default();
         let mut inside = 0usize;
-        for (corners, motion) in &self.bodies {
+        for (corners, motion, approach_only) in &self.bodies {
             let at = |w: Real, shift: Vector3| {
                 corners
                     .iter()
                     .map(move |c| c + motion * (w - self.d0) + shift)
             };
-            let approach: Vec<Point3> = at(open_width_m, back)
-                .chain(at(open_width_m, Vector3::zeros()))
+            let approach: Vec<Point3> = at(pick.open_width_m, back)
+                .chain(at(pick.open_width_m, Vector3::zeros()))
                 .collect();
-            let closing: Vec<Point3> = at(open_width_m, Vector3::zeros())
-                .chain(at(contact_width_m, Vector3::zeros()))
-                .collect();
+            let closing: Vec<Point3> = if *approach_only {
+                Vec::new()
+            } else {
+                at(pick.open_width_m, Vector3::zeros())
+                    .chain(at(pick.contact_width_m, Vector3::zeros()))
+                    .collect()
+            };
             for sweep in [approach, closing] {
                 let Some(hull) = hull(&sweep) else { continue };
                 for (centre, half) in &bin_boxes {
                     let bin_pose =
                         Isometry3::translation(centre.x as f32, centre.y as f32, centre.z as f32);
                     let cuboid = Cuboid::new(half.cast::<f32>());
-                    if intersection_test(&pose32, &hull, &bin_pose, &cuboid).unwrap_or(true) {
+                    if intersection_test(&pose32, &hull.shape, &bin_pose, &cuboid).unwrap_or(true) {
                         return Err(Hit::Bin);
                     }
                 }
-                inside += points_inside(&hull, &sweep, &pose32, cloud, index);
-                if inside > max_points {
+                inside += points_inside(&hull, &sweep, &pose32, obstacles);
+                if inside > obstacles.max_points {
                     return Err(Hit::Cloud { points: inside });
                 }
             }
@@ -162,7 +194,7 @@ impl GripperGeometry {
     }
 
     /// Distance from the bodies at `width_m` to the nearest cloud point not flagged in
-    /// `ignore`, capped at `max_m`.
+    /// `ignore`, capped at `max_m` (a lower bound near the bodies' edges).
     #[must_use]
     pub fn clearance_m(
         &self,
@@ -175,7 +207,7 @@ impl GripperGeometry {
     ) -> Real {
         let pose32: Isometry3<f32> = nalgebra::convert(*scene_from_tool);
         let mut best = max_m;
-        for (corners, motion) in &self.bodies {
+        for (corners, motion, _) in &self.bodies {
             let pts: Vec<Point3> = corners
                 .iter()
                 .map(|c| c + motion * (width_m - self.d0))
@@ -187,7 +219,7 @@ impl GripperGeometry {
                 if ignore.get(i).copied().unwrap_or(false) {
                     continue;
                 }
-                let d = Real::from(hull.distance_to_point(&pose32, &cloud[i], true));
+                let d = Real::from(hull.signed_distance(&pose32, &cloud[i]).max(0.0));
                 best = best.min(d);
             }
         }
@@ -215,9 +247,86 @@ fn corners(body: &Body) -> Vec<Point3> {
     }
 }
 
-fn hull(points: &[Point3]) -> Option<ConvexPolyhedron> {
+/// The points of `points` extreme along the 26 directions of a cube's faces, edges and
+/// corners: a small set spanning nearly the same hull (parry's hull of a densely sampled
+/// curved surface can come out with faces that break its point queries).
+fn support_points(points: &[Point3]) -> Vec<Point3> {
+    let mut out: Vec<Point3> = Vec::new();
+    for dx in -1..=1 {
+        for dy in -1..=1 {
+            for dz in -1..=1 {
+                if (dx, dy, dz) == (0, 0, 0) {
+                    continue;
+                }
+                let d = Vector3::new(Real::from(dx), Real::from(dy), Real::from(dz));
+                if let Some(p) = points
+                    .iter()
+                    .max_by(|a, b| a.coords.dot(&d).total_cmp(&b.coords.dot(&d)))
+                {
+                    if !out.contains(p) {
+                        out.push(*p);
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// A convex solid: parry's polyhedron for shape–shape tests (GJK on its vertices) and its
+/// face planes for point queries (parry's own point projection misreports points inside
+/// some hulls).
+struct Solid {
+    shape: ConvexPolyhedron,
+    /// Outward unit normals and offsets: inside is `n·p ≤ d` for every plane.
+    planes: Vec<(nalgebra::Vector3<f32>, f32)>,
+}
+
+impl Solid {
+    /// Whether `p` (scene frame) lies inside the solid placed at `pose`.
+    fn contains(&self, pose: &Isometry3<f32>, p: &P3<f32>) -> bool {
+        self.signed_distance(pose, p) <= 0.0
+    }
+
+    /// The largest plane distance of `p`: negative inside; outside, a lower bound on the
+    /// distance to the solid (exact off a face, short of it off an edge or corner).
+    fn signed_distance(&self, pose: &Isometry3<f32>, p: &P3<f32>) -> f32 {
+        let local = pose.inverse_transform_point(p);
+        self.planes
+            .iter()
+            .map(|(n, d)| n.dot(&local.coords) - d)
+            .fold(f32::NEG_INFINITY, f32::max)
+    }
+}
+
+fn hull(points: &[Point3]) -> Option<Solid> {
     let pts: Vec<P3<f32>> = points.iter().map(|p| p.cast::<f32>()).collect();
-    ConvexPolyhedron::from_convex_hull(&pts)
+    let (vertices, triangles) = parry3d::transformation::try_convex_hull(&pts).ok()?;
+    if vertices.len() < 4 {
+        return None;
+    }
+    let centroid = vertices
+        .iter()
+        .map(|v| v.coords)
+        .sum::<nalgebra::Vector3<f32>>()
+        / vertices.len() as f32;
+    let mut planes = Vec::with_capacity(triangles.len());
+    for t in &triangles {
+        let (a, b, c) = (
+            vertices[t[0] as usize],
+            vertices[t[1] as usize],
+            vertices[t[2] as usize],
+        );
+        let Some(mut n) = (b - a).cross(&(c - a)).try_normalize(1e-12) else {
+            continue;
+        };
+        if n.dot(&(a.coords - centroid)) < 0.0 {
+            n = -n;
+        }
+        planes.push((n, n.dot(&a.coords)));
+    }
+    let shape = ConvexPolyhedron::from_convex_mesh(vertices, &triangles)?;
+    Some(Solid { shape, planes })
 }
 
 fn bounding_sphere(points: &[Point3]) -> (Point3, Real) {
@@ -232,17 +341,62 @@ fn bounding_sphere(points: &[Point3]) -> (Point3, Real) {
 }
 
 fn points_inside(
-    hull: &ConvexPolyhedron,
+    hull: &Solid,
     local: &[Point3],
     pose: &Isometry3<f32>,
-    cloud: &[nalgebra::Point3<f32>],
-    index: &PointIndex,
+    obstacles: &Obstacles,
 ) -> usize {
     let (centre, radius) = bounding_sphere(local);
     let centre = pose * centre.cast::<f32>();
-    index
+    obstacles
+        .index
         .within(&centre, radius as f32)
         .into_iter()
-        .filter(|&i| hull.contains_point(pose, &cloud[i]))
+        .filter(|&i| {
+            !obstacles
+                .ignore
+                .is_some_and(|m| m.get(i).copied().unwrap_or(false))
+        })
+        .filter(|&i| hull.contains(pose, &obstacles.cloud[i]))
         .count()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::catalogue;
+
+    #[test]
+    fn every_body_has_a_hull() {
+        for name in catalogue::BUILTIN_NAMES {
+            let g = catalogue::builtin(name).unwrap();
+            let geometry = GripperGeometry::new(&g);
+            for (corners, _, approach_only) in &geometry.bodies {
+                assert!(
+                    hull(corners).is_some(),
+                    "{name}: no hull for a body (approach only: {approach_only})"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn solid_contains_its_centroid_and_not_far_points() {
+        let g = catalogue::builtin("default").unwrap();
+        let geometry = GripperGeometry::new(&g);
+        for (corners, _, _) in &geometry.bodies {
+            let solid = hull(corners).unwrap();
+            let c = corners.iter().map(|p| p.coords).sum::<Vector3>() / corners.len() as Real;
+            assert!(solid.contains(&Isometry3::identity(), &P3::from(c.cast::<f32>())));
+            assert!(!solid.contains(&Isometry3::identity(), &P3::new(1.0, 1.0, 1.0)));
+            assert!(
+                (solid.signed_distance(
+                    &Isometry3::identity(),
+                    &P3::from((c + Vector3::new(0.0, 1.0, 0.0)).cast::<f32>())
+                ) - 0.99)
+                    .abs()
+                    < 0.02
+            );
+        }
+    }
 }

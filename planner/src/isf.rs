@@ -12,7 +12,7 @@
 use nalgebra::{Matrix6, Vector6};
 
 use crate::cloud::{CloudError, PointCloud};
-use crate::gripper::{Gripper, MAX_PYRAMID_LEVELS, SurfacePoint};
+use crate::gripper::{Gripper, MAX_PYRAMID_LEVELS};
 use crate::kdtree::PointIndex;
 use crate::math::{Point3, Pose, Real, Rotation, Vector3, to_real, to_real_vec};
 
@@ -171,7 +171,7 @@ pub struct IsfResult {
     pub rms_distance_m: Real,
     /// Per finger, the fraction of its finest-level points with a surviving pair.
     pub coverage: Vec<Real>,
-    /// Mean object normal of each finger's patch at the result (zero where it has none).
+    /// Mean object normal of each finger's patch at the result (zero where it has no pairs).
     pub patch_normals: Vec<Vector3>,
     /// Pairs that survived the filters at the result.
     pub inlier_pairs: usize,
@@ -290,18 +290,27 @@ pub fn isf(
             }
             // Our addition: a finger without its pairs on a coarse level is inside the part or
             // beside it; open the jaw (as a pick approaches open) so it meets the surface from
-            // outside instead of being dragged deeper by the other fingers.
-            if work
+            // outside instead of being dragged deeper by the other fingers; hold it open
+            // until every finger has found the surface.
+            let searching = work
                 .per_finger
                 .iter()
-                .any(|&c| c < params.min_pairs_per_finger)
-            {
+                .any(|&c| c < params.min_pairs_per_finger);
+            if searching {
                 width = gripper.d_max_m();
             }
             // Line 10: IPFO solves (R*, t*, δd*) on the fixed pairs.
             let before = pose;
             let before_width = width;
-            if !ipfo(gripper, params, &work.pairs, gate, &mut pose, &mut width) {
+            if !ipfo(
+                gripper,
+                params,
+                &work.pairs,
+                gate,
+                !searching,
+                &mut pose,
+                &mut width,
+            ) {
                 stop = StopReason::NumericalFailure;
                 pose = before;
                 width = before_width;
@@ -337,6 +346,43 @@ pub fn isf(
         width,
         iterations_per_level,
         stop,
+        &mut work,
+    ))
+}
+
+/// Measures a given grasp without fitting: the correspondences, filters and metrics of an
+/// ISF result at `scene_from_tool` and `width_m` (the width clipped into the limits).
+pub fn evaluate_grasp(
+    surface: &ObjectSurface,
+    gripper: &Gripper,
+    scene_from_tool: &Pose,
+    width_m: Real,
+    params: &IsfParams,
+) -> Result<IsfResult, IsfError> {
+    check_params(params)?;
+    let width = width_m.clamp(gripper.d_min_m(), gripper.d_max_m());
+    if !(width.is_finite()
+        && scene_from_tool
+            .translation
+            .vector
+            .iter()
+            .all(|c| c.is_finite()))
+    {
+        return Err(IsfError::NonFiniteStart);
+    }
+    let mut work = Work {
+        pairs: Vec::new(),
+        per_finger: vec![0; gripper.fingers().len()],
+    };
+    let levels = vec![0; params.levels];
+    Ok(evaluate(
+        surface,
+        gripper,
+        params,
+        *scene_from_tool,
+        width,
+        levels,
+        StopReason::Converged,
         &mut work,
     ))
 }
@@ -481,99 +527,30 @@ fn filter(
     }
 }
 
-/// IPFO: block-coordinate descent over the palm pose and the jaw displacement, on fixed
-/// pairs. Returns false if the solve degenerated.
+/// IPFO: block-coordinate descent over the jaw displacement and the palm pose, on fixed
+/// pairs (the jaw held where `move_jaw` is false). Returns false if the solve degenerated.
+///
+/// The finger step runs first in each round: the jaw takes up what it can before the palm
+/// moves. With the palm first, a part seen only from above (its sides occluded, as a
+/// top-down camera sees it) pulls the whole gripper down along its upper faces instead of
+/// closing the jaw on them.
 fn ipfo(
     gripper: &Gripper,
     params: &IsfParams,
     pairs: &[Pair],
     max_translation_m: Real,
+    move_jaw: bool,
     pose: &mut Pose,
     width: &mut Real,
 ) -> bool {
     let alpha = params.normal_weight_m;
     let mut previous = Real::INFINITY;
     for _ in 0..params.ipfo_iterations {
-        // Palm step, δd fixed: linearise R ≈ I + [ω]× about the patch centroid c and solve the
-        // 6×6 normal equations for x = [ω; t] over point-to-plane rows
-        // [(p̂ × n_q)ᵀ, n_qᵀ]·x = (q − p̂)·n_q and normal rows α[(n_p × n_q)ᵀ, 0]·x = −α(n_p·n_q + 1).
-        let placed: Vec<(Point3, Vector3, &SurfacePoint)> = pairs
-            .iter()
-            .map(|pr| {
-                let s = &gripper.surface()[pr.surface as usize];
-                (
-                    finger_point(gripper, pr.surface, pose, *width),
-                    pose.rotation * s.n,
-                    s,
-                )
-            })
-            .collect();
-        let c = placed.iter().map(|(p, _, _)| p.coords).sum::<Vector3>() / placed.len() as Real;
-        let mut h = Matrix6::<Real>::zeros();
-        let mut g = Vector6::<Real>::zeros();
-        for ((p, np, _), pr) in placed.iter().zip(pairs) {
-            let arm = p.coords - c;
-            let row = Vector6::new(0.0, 0.0, 0.0, pr.nq.x, pr.nq.y, pr.nq.z);
-            let mut row = row;
-            row.fixed_rows_mut::<3>(0).copy_from(&arm.cross(&pr.nq));
-            let b = (pr.q - p).dot(&pr.nq);
-            h += row * row.transpose();
-            g += row * b;
-            if alpha > 0.0 {
-                let mut nrow = Vector6::zeros();
-                nrow.fixed_rows_mut::<3>(0)
-                    .copy_from(&(np.cross(&pr.nq) * alpha));
-                let nb = -alpha * (np.dot(&pr.nq) + 1.0);
-                h += nrow * nrow.transpose();
-                g += nrow * nb;
-            }
+        if move_jaw {
+            finger_step(gripper, pairs, pose, width);
         }
-        if let Some(prior) = params.approach_prior {
-            // Rows w·(ω × a) = w·(target − a), i.e. −w[a]×·ω = w·(target − a).
-            let a = pose.rotation * gripper.approach_axis();
-            let skew = -a.cross_matrix();
-            let w2 = prior.weight_m * prior.weight_m * pairs.len() as Real;
-            let rhs = prior.direction - a;
-            let block = skew.transpose() * skew * w2;
-            let mut hb = h.fixed_view_mut::<3, 3>(0, 0);
-            hb += block;
-            let mut gb = g.fixed_rows_mut::<3>(0);
-            gb += skew.transpose() * rhs * w2;
-        }
-        // Light damping keeps symmetric directions (sliding along a pin) from drifting.
-        let n = pairs.len() as Real;
-        for k in 0..3 {
-            h[(k, k)] += 2e-6 * n;
-            h[(k + 3, k + 3)] += 1e-5 * n;
-        }
-        let Some(x) = h.cholesky().map(|ch| ch.solve(&g)) else {
+        if !palm_step(gripper, params, pairs, max_translation_m, pose, *width) {
             return false;
-        };
-        if !x.iter().all(|v| v.is_finite()) {
-            return false;
-        }
-        // A trust region: the linearisation holds for small steps only.
-        let omega = clamp_norm(Vector3::new(x[0], x[1], x[2]), MAX_ROTATION_STEP_RAD);
-        let tau = clamp_norm(Vector3::new(x[3], x[4], x[5]), max_translation_m);
-        // R ← exp([ω]×)·R, rotating about c, then translating by t.
-        let rot = Rotation::from_scaled_axis(omega);
-        let about_c =
-            nalgebra::Translation3::from(c + tau) * rot * nalgebra::Translation3::from(-c);
-        *pose = about_c * *pose;
-
-        // Finger step, (R, t) fixed: residual H_i + K_i·Δ with H_i = (p̂_i − q_i)·n_q and
-        // K_i = (R·m_i)·n_q; closed form Δ* = −ΣK·H / ΣK², clipped to [d_min − d, d_max − d].
-        let (mut kh, mut kk) = (0.0, 0.0);
-        for pr in pairs {
-            let s = &gripper.surface()[pr.surface as usize];
-            let p = finger_point(gripper, pr.surface, pose, *width);
-            let k = (pose.rotation * s.motion).dot(&pr.nq);
-            kh += k * (p - pr.q).dot(&pr.nq);
-            kk += k * k;
-        }
-        if kk > 1e-12 {
-            let delta = (-kh / kk).clamp(gripper.d_min_m() - *width, gripper.d_max_m() - *width);
-            *width += delta;
         }
         // Stop when the error no longer changes.
         let e = pair_error(gripper, pairs, pose, *width, alpha);
@@ -585,6 +562,89 @@ fn ipfo(
         }
         previous = e;
     }
+    true
+}
+
+/// Finger step, (R, t) fixed: residual `H_i + K_i·Δ` with `H_i = (p̂_i − q_i)·n_q` and
+/// `K_i = (R·m_i)·n_q`; closed form `Δ* = −ΣK·H / ΣK²`, clipped to `[d_min − d, d_max − d]`.
+fn finger_step(gripper: &Gripper, pairs: &[Pair], pose: &Pose, width: &mut Real) {
+    let (mut kh, mut kk) = (0.0, 0.0);
+    for pr in pairs {
+        let s = &gripper.surface()[pr.surface as usize];
+        let p = finger_point(gripper, pr.surface, pose, *width);
+        let k = (pose.rotation * s.motion).dot(&pr.nq);
+        kh += k * (p - pr.q).dot(&pr.nq);
+        kk += k * k;
+    }
+    if kk > 1e-12 {
+        let delta = (-kh / kk).clamp(gripper.d_min_m() - *width, gripper.d_max_m() - *width);
+        *width += delta;
+    }
+}
+
+/// Palm step, δd fixed: linearise `R ≈ I + [ω]×` about the patch centroid `c` and solve the
+/// 6×6 normal equations for `x = [ω; t]` over point-to-plane rows
+/// `[(p̂ × n_q)ᵀ, n_qᵀ]·x = (q − p̂)·n_q` and normal rows `α[(n_p × n_q)ᵀ, 0]·x = −α(n_p·n_q + 1)`;
+/// then `R ← exp([ω]×)·R` about `c`, and translate by `t`. False if the system is singular.
+fn palm_step(
+    gripper: &Gripper,
+    params: &IsfParams,
+    pairs: &[Pair],
+    max_translation_m: Real,
+    pose: &mut Pose,
+    width: Real,
+) -> bool {
+    let alpha = params.normal_weight_m;
+    let n = pairs.len() as Real;
+    let c = pairs
+        .iter()
+        .map(|pr| finger_point(gripper, pr.surface, pose, width).coords)
+        .sum::<Vector3>()
+        / n;
+    let mut h = Matrix6::<Real>::zeros();
+    let mut g = Vector6::<Real>::zeros();
+    for pr in pairs {
+        let p = finger_point(gripper, pr.surface, pose, width);
+        let np = pose.rotation * gripper.surface()[pr.surface as usize].n;
+        let mut row = Vector6::new(0.0, 0.0, 0.0, pr.nq.x, pr.nq.y, pr.nq.z);
+        row.fixed_rows_mut::<3>(0)
+            .copy_from(&(p.coords - c).cross(&pr.nq));
+        h += row * row.transpose();
+        g += row * (pr.q - p).dot(&pr.nq);
+        if alpha > 0.0 {
+            let mut nrow = Vector6::zeros();
+            nrow.fixed_rows_mut::<3>(0)
+                .copy_from(&(np.cross(&pr.nq) * alpha));
+            h += nrow * nrow.transpose();
+            g += nrow * (-alpha * (np.dot(&pr.nq) + 1.0));
+        }
+    }
+    if let Some(prior) = params.approach_prior {
+        // Rows w·(ω × a) = w·(target − a), i.e. −w[a]×·ω = w·(target − a).
+        let a = pose.rotation * gripper.approach_axis();
+        let skew = -a.cross_matrix();
+        let w2 = prior.weight_m * prior.weight_m * n;
+        let mut hb = h.fixed_view_mut::<3, 3>(0, 0);
+        hb += skew.transpose() * skew * w2;
+        let mut gb = g.fixed_rows_mut::<3>(0);
+        gb += skew.transpose() * (prior.direction - a) * w2;
+    }
+    // Light damping keeps symmetric directions (sliding along a pin) from drifting.
+    for k in 0..3 {
+        h[(k, k)] += 2e-6 * n;
+        h[(k + 3, k + 3)] += 1e-5 * n;
+    }
+    let Some(x) = h.cholesky().map(|ch| ch.solve(&g)) else {
+        return false;
+    };
+    if !x.iter().all(|v| v.is_finite()) {
+        return false;
+    }
+    // A trust region: the linearisation holds for small steps only.
+    let omega = clamp_norm(Vector3::new(x[0], x[1], x[2]), MAX_ROTATION_STEP_RAD);
+    let tau = clamp_norm(Vector3::new(x[3], x[4], x[5]), max_translation_m);
+    let rot = Rotation::from_scaled_axis(omega);
+    *pose = nalgebra::Translation3::from(c + tau) * rot * nalgebra::Translation3::from(-c) * *pose;
     true
 }
 
@@ -667,7 +727,13 @@ fn evaluate(
         .iter()
         .map(|n| n.try_normalize(1e-12).unwrap_or_else(Vector3::zeros))
         .collect();
-    let antipodal = is_antipodal(gripper, &patch_normals, params.min_antipodal_angle_rad);
+    let approach = pose.rotation * gripper.approach_axis();
+    let antipodal = is_antipodal(
+        gripper,
+        &patch_normals,
+        &approach,
+        params.min_antipodal_angle_rad,
+    );
     if !antipodal && stop.is_usable() {
         stop = StopReason::NotAntipodal;
     }
@@ -732,9 +798,25 @@ fn contact_width(gripper: &Gripper, pairs: &[Pair], pose: &Pose, width: Real) ->
 }
 
 /// Every pair of opposing fingers (couplings of opposite sign) must have patch normals at least
-/// `min_angle` apart.
-fn is_antipodal(gripper: &Gripper, patch_normals: &[Vector3], min_angle: Real) -> bool {
+/// `min_angle` apart, measured across the approach axis: a camera above sees the upper parts
+/// of the contact patches, whose normals tilt toward it; what must oppose is their push
+/// across the jaw.
+fn is_antipodal(
+    gripper: &Gripper,
+    patch_normals: &[Vector3],
+    approach: &Vector3,
+    min_angle: Real,
+) -> bool {
     let cos_max = min_angle.cos();
+    let across: Vec<Vector3> = patch_normals
+        .iter()
+        .map(|n| {
+            (n - approach * n.dot(approach))
+                .try_normalize(1e-12)
+                .unwrap_or_else(Vector3::zeros)
+        })
+        .collect();
+    let patch_normals = across.as_slice();
     let jaw = gripper.jaw_axis();
     let fingers = gripper.fingers();
     for (a, fa) in fingers.iter().enumerate() {

@@ -131,7 +131,7 @@ mod tests {
             got.sort_unstable();
             let want: Vec<usize> = (0..points.len()).filter(|&i| points[i].coords.norm_squared() <= r * r).collect();
             // Points exactly on the boundary may round either way.
-            let boundary = |i: &usize| ((points[*i].coords.norm_squared() - r * r).abs() < 1e-6);
+            let boundary = |i: &usize| (points[*i].coords.norm_squared() - r * r).abs() < 1e-6;
             let got_core: Vec<usize> = got.iter().copied().filter(|i| !boundary(i)).collect();
             let want_core: Vec<usize> = want.iter().copied().filter(|i| !boundary(i)).collect();
             prop_assert_eq!(got_core, want_core);

@@ -36,9 +36,9 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::cloud::Aabb;
-use crate::collision::{BinSpec, GripperGeometry, Hit};
+use crate::collision::{BinSpec, GripperGeometry, Obstacles, Pick};
 use crate::gripper::Gripper;
-use crate::isf::{IsfParams, IsfResult, IsfStart, ObjectSurface, isf};
+use crate::isf::{IsfParams, IsfResult, IsfStart, ObjectSurface, evaluate_grasp, isf};
 use crate::kmeans::kmeans;
 use crate::math::{Point3, Pose, Real, Rotation, Vector3, pose_from_axes};
 use crate::reach::{RobotModel, approach_within};
@@ -275,19 +275,20 @@ pub fn plan_streaming(
     let cloud = surface.cloud();
     let points = cloud.points();
 
-    // Region of interest, without the declared bin's floor and walls (nothing to grasp there).
+    // The declared bin's own surfaces: nothing to grasp there, and checked exactly as boxes
+    // rather than as noisy points.
+    let on_bin: Vec<bool> = match &request.bin {
+        Some(b) => points.iter().map(|p| near_bin_surface(b, p)).collect(),
+        None => vec![false; points.len()],
+    };
+    // Region of interest.
     let region: Vec<usize> = (0..points.len())
         .filter(|&i| {
-            request
-                .region
-                .as_ref()
-                .is_none_or(|r| r.contains(&points[i]))
-        })
-        .filter(|&i| {
-            request
-                .bin
-                .as_ref()
-                .is_none_or(|b| !near_bin_surface(b, &points[i]))
+            !on_bin[i]
+                && request
+                    .region
+                    .as_ref()
+                    .is_none_or(|r| r.contains(&points[i]))
         })
         .collect();
     if region.is_empty() {
@@ -322,6 +323,7 @@ pub fn plan_streaming(
         gripper,
         request,
         geometry: &geometry,
+        on_bin: &on_bin,
     };
     let mut arms = vec![Arm::default(); medoids.len()];
     let mut accepted: Vec<Grasp> = Vec::new();
@@ -627,15 +629,20 @@ struct Context<'a> {
     gripper: &'a Gripper,
     request: &'a PlanRequest,
     geometry: &'a GripperGeometry,
+    /// Per cloud point, whether it lies on the declared bin's surfaces.
+    on_bin: &'a [bool],
 }
 
 /// Quality gates of a fit before it is checked further.
 const MAX_RMS_M: Real = 0.0015;
-const MIN_COVERAGE: Real = 0.15;
+const MIN_COVERAGE: Real = 0.05;
 /// How far each finger opens beyond contact for the approach, metres.
 const OPEN_MARGIN_M: Real = 0.004;
 /// Cloud points tolerated inside a body (sensor noise at the contacts).
 const MAX_POINTS_IN_COLLISION: usize = 3;
+/// Back-off along the approach for a colliding fit: step and number of steps.
+const BACKOFF_STEP_M: Real = 0.001;
+const MAX_BACKOFF_STEPS: usize = 4;
 
 impl Context<'_> {
     /// One ISF run and the checks of its result.
@@ -648,18 +655,62 @@ impl Context<'_> {
         (self.check(&fit, cluster), iterations)
     }
 
+    /// Whether a fit fails the quality gates.
+    fn poor_fit(&self, fit: &IsfResult) -> bool {
+        let min_cov = fit.coverage.iter().copied().fold(Real::INFINITY, Real::min);
+        // A contact width at the jaw's limit: the part is wider than the jaw opens.
+        !fit.stop.is_usable()
+            || fit.rms_distance_m > MAX_RMS_M
+            || min_cov < MIN_COVERAGE
+            || fit.contact_width_m >= self.gripper.d_max_m() - 1e-6
+    }
+
     fn check(&self, fit: &IsfResult, cluster: usize) -> Outcome {
         let (g, r) = (self.gripper, self.request);
-        let min_cov = fit.coverage.iter().copied().fold(Real::INFINITY, Real::min);
-        if !fit.stop.is_usable() || fit.rms_distance_m > MAX_RMS_M || min_cov < MIN_COVERAGE {
+        if self.poor_fit(fit) {
             return Outcome::FitFailed;
         }
-        // The part is wider than the jaw opens: the fingers would land on it.
-        if fit.contact_width_m >= g.d_max_m() - 1e-6 {
-            return Outcome::FitFailed;
-        }
+        // Collision along the whole pick. A part seen only from above lets the fit slide down
+        // its flanks into the floor or a neighbour: back off along the approach, 1 mm at a
+        // time, and keep the first collision-free pose that still fits.
+        let cloud = self.surface.cloud().points();
+        let index = self.surface.index();
+        let obstacles = Obstacles {
+            cloud,
+            index,
+            ignore: Some(self.on_bin),
+            bin: r.bin.as_ref(),
+            max_points: MAX_POINTS_IN_COLLISION,
+        };
+        let approach = fit.scene_from_tool.rotation * g.approach_axis();
+        let mut backed_off = None;
+        let mut fit = std::borrow::Cow::Borrowed(fit);
+        let mut step = 0;
+        let open = loop {
+            let open = (fit.contact_width_m + 2.0 * OPEN_MARGIN_M).min(g.d_max_m());
+            let pick = Pick {
+                scene_from_tool: fit.scene_from_tool,
+                open_width_m: open,
+                contact_width_m: fit.contact_width_m,
+                pregrasp_offset_m: r.pregrasp_offset_m,
+            };
+            if self.geometry.check_pick(&pick, &obstacles).is_ok() {
+                break open;
+            }
+            step += 1;
+            if step > MAX_BACKOFF_STEPS {
+                return Outcome::Collision;
+            }
+            let base = backed_off.get_or_insert(fit.scene_from_tool);
+            let pose =
+                nalgebra::Translation3::from(-approach * (BACKOFF_STEP_M * step as Real)) * *base;
+            match evaluate_grasp(self.surface, g, &pose, fit.width_m, &r.isf) {
+                Ok(moved) if !self.poor_fit(&moved) => fit = std::borrow::Cow::Owned(moved),
+                _ => return Outcome::Collision,
+            }
+        };
+        let fit = fit.as_ref();
         let pose = fit.scene_from_tool;
-        let approach = pose.rotation * g.approach_axis();
         let pregrasp = nalgebra::Translation3::from(-approach * r.pregrasp_offset_m) * pose;
         // Reachability: approach cone, workspace, robot.
         if !approach_within(
@@ -681,25 +732,8 @@ impl Context<'_> {
                 return Outcome::Unreachable;
             }
         }
-        // Collision along the whole pick.
-        let open = (fit.contact_width_m + 2.0 * OPEN_MARGIN_M).min(g.d_max_m());
-        let cloud = self.surface.cloud().points();
-        let index = self.surface.index();
-        if let Err(hit) = self.geometry.check_pick(
-            &pose,
-            open,
-            fit.contact_width_m,
-            r.pregrasp_offset_m,
-            cloud,
-            index,
-            r.bin.as_ref(),
-            MAX_POINTS_IN_COLLISION,
-        ) {
-            let _: Hit = hit;
-            return Outcome::Collision;
-        }
         // Stability terms.
-        let segment = local_segment(self.surface, fit, r.bin.as_ref());
+        let segment = local_segment(self.surface, fit, self.on_bin);
         let tcp = Point3::from(pose.translation.vector);
         let centring = segment.centroid.map_or(0.0, |c| {
             let d = c - tcp;
@@ -716,7 +750,7 @@ impl Context<'_> {
         };
         let parts = ScoreParts {
             fit: (-fit.rms_distance_m / 0.001).exp(),
-            coverage: min_cov.min(1.0),
+            coverage: fit.coverage.iter().copied().fold(1.0, Real::min),
             antipodality: antipodality.clamp(0.0, 1.0),
             centring,
             clearance: clearance.clamp(0.0, 1.0),
@@ -743,7 +777,7 @@ struct Segment {
 
 /// The local part: cloud points connected (3 mm steps) to the contact points, within 50 mm of
 /// the TCP, without the declared bin's surfaces.
-fn local_segment(surface: &ObjectSurface, fit: &IsfResult, bin: Option<&BinSpec>) -> Segment {
+fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> Segment {
     const STEP_M: f32 = 0.003;
     const RADIUS_M: f32 = 0.05;
     let points = surface.cloud().points();
@@ -754,7 +788,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, bin: Option<&BinSpec>
         &nalgebra::Point3::from(tcp),
         0.5 * fit.contact_width_m as f32 + STEP_M,
     );
-    queue.retain(|&i| bin.is_none_or(|b| !near_bin_surface(b, &points[i])));
+    queue.retain(|&i| !on_bin[i]);
     for &i in &queue {
         members[i] = true;
     }
@@ -763,10 +797,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, bin: Option<&BinSpec>
         sum += points[i].coords.cast::<f64>();
         count += 1;
         for j in index.within(&points[i], STEP_M) {
-            if !members[j]
-                && (points[j].coords - tcp).norm() <= RADIUS_M
-                && bin.is_none_or(|b| !near_bin_surface(b, &points[j]))
-            {
+            if !members[j] && (points[j].coords - tcp).norm() <= RADIUS_M && !on_bin[j] {
                 members[j] = true;
                 queue.push(j);
             }

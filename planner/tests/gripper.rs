@@ -1,4 +1,5 @@
 //! Gripper files: validation names the bad field; built-ins round-trip through TOML.
+#![allow(clippy::unwrap_used)] // Test fixtures: a failed unwrap is a failed test.
 
 use grasp_planner::gripper::{BodySpec, GripperSpec, MeshSpec, SurfaceSpec};
 use grasp_planner::{Gripper, GripperError, catalogue};

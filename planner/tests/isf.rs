@@ -6,6 +6,7 @@
 //! band (ε0 = 0.008) while still failing any fit that lands on the wrong side or width.
 //! Symmetries are respected: a pin may be gripped anywhere along its axis and at any angle
 //! about it, so those coordinates are not compared.
+#![allow(clippy::unwrap_used)] // Test fixtures: a failed unwrap is a failed test.
 
 mod common;
 

@@ -1,10 +1,11 @@
 //! The planning pipeline on synthetic scenes: grasps found, collisions and reach enforced,
 //! bad requests refused, determinism.
+#![allow(clippy::unwrap_used)] // Test fixtures: a failed unwrap is a failed test.
 
 mod common;
 
 use common::top_down;
-use grasp_planner::collision::{GripperGeometry, Hit};
+use grasp_planner::collision::{GripperGeometry, Hit, Obstacles, Pick};
 use grasp_planner::math::{Point3, Pose, Real, Vector3};
 use grasp_planner::reach::RobotModel;
 use grasp_planner::{
@@ -108,6 +109,32 @@ fn same_seed_same_grasps() {
     assert_ne!(a.grasps, c.grasps, "the seed has no effect");
 }
 
+fn pick(scene_from_tool: Pose, open_width_m: Real, contact_width_m: Real) -> Pick {
+    Pick {
+        scene_from_tool,
+        open_width_m,
+        contact_width_m,
+        pregrasp_offset_m: 0.05,
+    }
+}
+
+fn obstacles(s: &ObjectSurface) -> Obstacles<'_> {
+    Obstacles {
+        cloud: s.cloud().points(),
+        index: s.index(),
+        ignore: None,
+        bin: None,
+        max_points: 3,
+    }
+}
+
+fn obstacles_in_bin<'a>(s: &'a ObjectSurface, bin: &'a BinSpec) -> Obstacles<'a> {
+    Obstacles {
+        bin: Some(bin),
+        ..obstacles(s)
+    }
+}
+
 #[test]
 fn fingers_through_a_neighbour_are_rejected() {
     let g = catalogue::builtin("default").unwrap();
@@ -116,18 +143,7 @@ fn fingers_through_a_neighbour_are_rejected() {
     // A second pin 8 mm from the first's surface: the 6 mm finger opening to 28 mm lands on it.
     let crowded = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.028, 0.0, 0.08)]);
     let alone = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.060, 0.0, 0.08)]);
-    let check = |s: &ObjectSurface| {
-        geometry.check_pick(
-            &grasp,
-            0.028,
-            0.020,
-            0.05,
-            s.cloud().points(),
-            s.index(),
-            Some(&bin()),
-            3,
-        )
-    };
+    let check = |s: &ObjectSurface| geometry.check_pick(&pick(grasp, 0.028, 0.020), &obstacles(s));
     assert!(
         matches!(check(&crowded), Err(Hit::Cloud { .. })),
         "{:?}",
@@ -137,21 +153,38 @@ fn fingers_through_a_neighbour_are_rejected() {
 }
 
 #[test]
+fn groove_tips_cannot_pass_a_part_wider_than_the_groove() {
+    let g = catalogue::builtin("default").unwrap();
+    let geometry = GripperGeometry::new(&g);
+    // The tips reach 3.6 mm inward of the groove bottom: a 25 mm pin does not pass a 30 mm
+    // opening, a 20 mm pin does.
+    let wide = synthetic::transformed(
+        &seen_from_above(&synthetic::cylinder(0.0125, 0.08, 0.001, true)),
+        &Pose::translation(0.0, 0.0, 0.0125),
+    );
+    let wide = ObjectSurface::new(wide).unwrap();
+    let grasp = top_down([0.0, 0.0, 0.0125], 0.0);
+    let hit = geometry.check_pick(&pick(grasp, 0.030, 0.025), &obstacles(&wide));
+    assert!(matches!(hit, Err(Hit::Cloud { .. })), "{hit:?}");
+    let fits = ObjectSurface::new(pin_at(0.0, 0.0, 0.08)).unwrap();
+    let grasp = top_down([0.0, 0.0, 0.010], 0.0);
+    assert_eq!(
+        geometry.check_pick(&pick(grasp, 0.028, 0.020), &obstacles(&fits)),
+        Ok(())
+    );
+}
+
+#[test]
 fn fingers_through_a_bin_wall_are_rejected() {
     let g = catalogue::builtin("default").unwrap();
     let geometry = GripperGeometry::new(&g);
     let surface = scene(&[]);
+    let the_bin = bin();
     let check = |x: Real| {
         let grasp = top_down([x, 0.0, 0.010], 0.0);
         geometry.check_pick(
-            &grasp,
-            0.028,
-            0.020,
-            0.05,
-            surface.cloud().points(),
-            surface.index(),
-            Some(&bin()),
-            3,
+            &pick(grasp, 0.028, 0.020),
+            &obstacles_in_bin(&surface, &the_bin),
         )
     };
     // Wall inside face at x = 0.15; the finger's outer face is 14 + 6 mm from the TCP.

@@ -133,8 +133,8 @@ impl StereoCamera {
             bin.inner_min_m[2],
         );
         [
-            Self::looking_at("cam0", c + Vector3::new(-0.15, -0.25, 1.0), c),
-            Self::looking_at("cam1", c + Vector3::new(0.15, 0.25, 1.0), c),
+            Self::looking_at("cam0", c + Vector3::new(-0.35, -0.30, 0.9), c),
+            Self::looking_at("cam1", c + Vector3::new(0.35, 0.30, 0.9), c),
         ]
     }
 

@@ -576,6 +576,15 @@ async fn metrics_parse_and_move_after_calls() {
     assert_eq!(metric(&after, "grasp_plans_in_flight", &[]), Some(0.0));
 }
 
+/// Runs graspctl against `server`.
+fn graspctl(server: &Server, args: &[&str]) -> std::process::Output {
+    Command::new(bin_dir().join("graspctl"))
+        .args(["--endpoint", &server.endpoint()])
+        .args(args)
+        .output()
+        .expect("running graspctl")
+}
+
 /// One unary gRPC call over raw HTTP/2: the status code and message it ends with.
 async fn raw_call(
     addr: SocketAddr,
@@ -802,44 +811,31 @@ async fn bad_inputs_get_the_right_status_and_the_server_keeps_serving() {
         .await
         .unwrap();
     assert!(!reply.valid && reply.error.contains("d_min_m"), "{reply:?}");
-    let toml_path = tmp("bad.toml");
+    // graspctl validate: exit code 2 and the reason for a bad file, success for a good one.
+    let validate = |spec: &grasp_planner::GripperSpec| {
+        let path = tmp(&format!("{}-{}.toml", spec.name, spec.d_max_m));
+        std::fs::write(&path, toml::to_string(spec).unwrap()).unwrap();
+        let out = graspctl(&server, &["validate", path.to_str().unwrap()]);
+        let _ = std::fs::remove_file(path);
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+        )
+    };
     let mut spec = grasp_planner::catalogue::builtin("flat")
         .unwrap()
         .spec()
         .clone();
     spec.d_max_m = 0.001;
-    std::fs::write(&toml_path, toml::to_string(&spec).unwrap()).unwrap();
-    let out = Command::new(bin_dir().join("graspctl"))
-        .args(["--endpoint", &server.endpoint(), "validate"])
-        .arg(&toml_path)
-        .output()
-        .unwrap();
-    assert_eq!(
-        out.status.code(),
-        Some(2),
-        "{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
+    let (code, text) = validate(&spec);
+    assert_eq!(code, Some(2), "{text}");
     assert!(
-        String::from_utf8_lossy(&out.stdout).starts_with("invalid: gripper.spec: width limits")
+        text.starts_with("invalid: gripper.spec: width limits"),
+        "{text}"
     );
     spec.d_max_m = 0.05;
-    std::fs::write(&toml_path, toml::to_string(&spec).unwrap()).unwrap();
-    let out = Command::new(bin_dir().join("graspctl"))
-        .args(["--endpoint", &server.endpoint(), "validate"])
-        .arg(&toml_path)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stdout)
-    );
-    let _ = std::fs::remove_file(toml_path);
-    let out = Command::new(bin_dir().join("graspctl"))
-        .args(["--endpoint", &server.endpoint(), "grippers"])
-        .output()
-        .unwrap();
+    assert_eq!(validate(&spec).0, Some(0));
+    let out = graspctl(&server, &["grippers"]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("flat"));
     // Still serving.
     let reply = client
@@ -904,4 +900,20 @@ async fn thirty_two_clients_at_once_get_answers_or_clean_shedding() {
         server.client().await.plan(request).await.is_ok(),
         "still serving after the burst"
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_short_deadline_returns_the_grasps_found_by_then() {
+    let server = Server::start(&[]);
+    let deadline = Duration::from_millis(600);
+    let client = server.client().await.with_deadline(deadline);
+    let start = Instant::now();
+    let reply = client
+        .plan(plan_request(&pin_cloud(), 1000, 1_000_000, 5))
+        .await
+        .expect("an answer, not an error, when the deadline binds");
+    assert!(start.elapsed() < deadline, "answered within the deadline");
+    let stats = reply.stats.unwrap();
+    assert_eq!(stats.stop, v1::PlanStop::TimeBudget as i32, "{stats:?}");
+    assert!(stats.isf_runs > 0);
 }
