@@ -58,6 +58,10 @@ enum Command {
         /// Most ISF runs (0: the server's default).
         #[arg(long, default_value_t = 0)]
         max_isf_runs: u32,
+        /// The bin, so that grasps hitting it are rejected: inner min x,y,z, inner max x,y,z
+        /// and wall thickness, metres (7 comma-separated numbers).
+        #[arg(long, value_parser = parse_bin, allow_hyphen_values = true)]
+        bin: Option<[f64; 7]>,
         /// Draw the grasps over a top view of the cloud into this PNG.
         #[arg(long)]
         png: Option<PathBuf>,
@@ -117,6 +121,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             n,
             seed,
             max_isf_runs,
+            bin,
             png,
         } => {
             let points = cloud_file::read_cloud(&cloud)
@@ -131,6 +136,14 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 max_grasps: n,
                 seed,
                 max_isf_runs,
+                bin: bin.map(|b| {
+                    let v = |x, y, z| Some(v1::Vec3 { x, y, z });
+                    v1::BinSpec {
+                        inner_min_m: v(b[0], b[1], b[2]),
+                        inner_max_m: v(b[3], b[4], b[5]),
+                        wall_thickness_m: b[6],
+                    }
+                }),
                 ..Default::default()
             };
             let reply = client.plan(request).await?;
@@ -217,6 +230,16 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+fn parse_bin(text: &str) -> Result<[f64; 7], String> {
+    let values: Vec<f64> = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("{v:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    values
+        .try_into()
+        .map_err(|v: Vec<f64>| format!("expected 7 numbers, got {}", v.len()))
 }
 
 fn info_json(g: &v1::GripperInfo) -> serde_json::Value {
