@@ -61,13 +61,17 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let params = IsfParams::default();
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
 
-    let (mut times, mut pose_err, mut angle_err, mut width_err, mut iterations) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut times, mut pose_err, mut angle_err, mut width_err, mut iterations) =
+        (vec![], vec![], vec![], vec![], vec![]);
     let (mut converged, mut usable) = (0usize, 0usize);
     for _ in 0..args.runs {
         let offset = random_in_ball(&mut rng) * 0.010;
         let rotation = random_in_ball(&mut rng) * 15f64.to_radians();
         let width = rng.random_range(gripper.d_min_m()..=gripper.d_max_m());
-        let start = IsfStart { scene_from_tool: perturbed(&truth, offset, rotation), width_m: width };
+        let start = IsfStart {
+            scene_from_tool: perturbed(&truth, offset, rotation),
+            width_m: width,
+        };
         let t = Instant::now();
         let r = isf(&surface, &gripper, &start, &params)?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
@@ -85,7 +89,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 
     // KD-tree build on a 200k-point cloud: a bin-sized plane of jittered points.
     let big: Vec<nalgebra::Point3<f32>> = (0..200_000)
-        .map(|_| nalgebra::Point3::new(rng.random_range(-0.3..0.3), rng.random_range(-0.2..0.2), rng.random_range(0.0..0.01)))
+        .map(|_| {
+            nalgebra::Point3::new(
+                rng.random_range(-0.3..0.3),
+                rng.random_range(-0.2..0.2),
+                rng.random_range(0.0..0.01),
+            )
+        })
         .collect();
     let mut builds = Vec::new();
     for _ in 0..5 {
@@ -132,7 +142,11 @@ fn rayon_threads() -> usize {
 /// A uniform sample of the unit ball.
 fn random_in_ball(rng: &mut impl Rng) -> Vector3 {
     loop {
-        let v = Vector3::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+        let v = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
         if v.norm_squared() <= 1.0 {
             return v;
         }

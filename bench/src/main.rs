@@ -2,12 +2,16 @@
 //! with `--json`). Every workload is generated from a seed, so runs are comparable.
 
 mod isf;
+mod plan_cmd;
 mod serve;
 
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "grasp-bench", about = "Measure the grasp planner and print the figures")]
+#[command(
+    name = "grasp-bench",
+    about = "Measure the grasp planner and print the figures"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -17,6 +21,8 @@ struct Cli {
 enum Command {
     /// Single ISF runs from perturbed starts on seeded synthetic objects, and KD-tree build time.
     Isf(isf::Args),
+    /// The planning pipeline on simulated single/light/heavy scenes, with physics lift tests.
+    Plan(plan_cmd::Args),
     /// End-to-end PlanGrasps latency over gRPC on loopback for heavy scenes, and the
     /// decode + KD-tree floor measured in the same run.
     Serve(serve::Args),
@@ -25,6 +31,7 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Isf(args) => isf::run(&args),
+        Command::Plan(args) => plan_cmd::run(&args),
         Command::Serve(args) => serve::run(&args),
     }
 }

@@ -95,6 +95,9 @@ pub struct Obstacles<'a> {
     pub ignore: Option<&'a [bool]>,
     /// The bin.
     pub bin: Option<&'a BinSpec>,
+    /// Clearance the gripper must keep from the bin's walls and floor, metres (the bin is
+    /// known exactly, but the cell's calibration and the fingertips' edges are not).
+    pub bin_margin_m: Real,
     /// Cloud points tolerated inside the gripper (sensor noise at the contacts).
     pub max_points: usize,
 }
@@ -179,7 +182,8 @@ impl GripperGeometry {
                 for (centre, half) in &bin_boxes {
                     let bin_pose =
                         Isometry3::translation(centre.x as f32, centre.y as f32, centre.z as f32);
-                    let cuboid = Cuboid::new(half.cast::<f32>());
+                    let cuboid =
+                        Cuboid::new((half + Vector3::repeat(obstacles.bin_margin_m)).cast::<f32>());
                     if intersection_test(&pose32, &hull.shape, &bin_pose, &cuboid).unwrap_or(true) {
                         return Err(Hit::Bin);
                     }

@@ -9,7 +9,10 @@
 //! cluster is an arm of a bandit. A run at arm `k` starts ISF at the cluster's medoid (first
 //! pull) or at a random member point (later pulls), with the TCP half the reference width
 //! below that surface point along the approach, the approach tilted at random within half the
-//! allowed cone, and a random roll. Each run's regret is
+//! allowed cone, and the jaw across the local part (see `start_pose`). ISF runs with a prior
+//! pulling the approach toward the preferred direction (a pin's roll about its own axis is
+//! otherwise free). A colliding fit is backed off along its approach up to 4 mm. Each run's
+//! regret is
 //!
 //! `regret = 1.0` (fit failed) `| 0.8` (collision) `| 0.6` (unreachable) `| 0.5·(1 − score)`
 //! (accepted, `score` below),
@@ -19,10 +22,10 @@
 //! regret are pulled more, a high-regret arm's weight falls, and the bound keeps exploring.
 //!
 //! **Score** (each part in `[0, 1]`, higher is better):
-//! `0.30·fit + 0.20·coverage + 0.15·antipodality + 0.20·centring + 0.15·clearance`, where
+//! `0.25·fit + 0.15·coverage + 0.15·antipodality + 0.30·centring + 0.15·clearance`, where
 //! `fit = exp(−rms / 1 mm)` (point-to-plane RMS of the contact pairs), `coverage` = the smaller
 //! finger's contact coverage, `antipodality = (1 − n₁·n₂)/2` of the two patches' mean normals,
-//! `centring = exp(−(d / 15 mm)²)` with `d` the distance, across the approach axis, from the
+//! `centring = exp(−(d / 12 mm)²)` with `d` the distance, across the approach axis, from the
 //! TCP to the centroid of the local part segment (points connected to the contacts, within
 //! 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance from the open gripper's
 //! bodies to the nearest point outside that segment. Near-identical grasps (TCPs within 5 mm
@@ -36,9 +39,11 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
 use crate::cloud::Aabb;
-use crate::collision::{BinSpec, GripperGeometry, Obstacles, Pick};
+use crate::collision::{BinSpec, GripperGeometry, Hit, Obstacles, Pick};
 use crate::gripper::Gripper;
-use crate::isf::{IsfParams, IsfResult, IsfStart, ObjectSurface, evaluate_grasp, isf};
+use crate::isf::{
+    ApproachPrior, IsfParams, IsfResult, IsfStart, ObjectSurface, evaluate_grasp, isf,
+};
 use crate::kmeans::kmeans;
 use crate::math::{Point3, Pose, Real, Rotation, Vector3, pose_from_axes};
 use crate::reach::{RobotModel, approach_within};
@@ -141,10 +146,10 @@ impl ScoreParts {
     /// The weighted score.
     #[must_use]
     pub fn total(&self) -> Real {
-        0.30 * self.fit
-            + 0.20 * self.coverage
+        0.25 * self.fit
+            + 0.15 * self.coverage
             + 0.15 * self.antipodality
-            + 0.20 * self.centring
+            + 0.30 * self.centring
             + 0.15 * self.clearance
     }
 }
@@ -196,6 +201,8 @@ pub struct PlanStats {
     pub fit_failures: usize,
     /// Candidates rejected for collision with the cloud or the bin.
     pub collision_rejections: usize,
+    /// Of those, the ones that hit the declared bin (the rest hit cloud points).
+    pub bin_collisions: usize,
     /// Candidates rejected as outside the approach cone, the workspace or the robot's reach.
     pub reach_rejections: usize,
     /// Accepted candidates suppressed as near-duplicates.
@@ -318,12 +325,22 @@ pub fn plan_streaming(
     let clustering_s = t0.elapsed().as_secs_f64();
 
     let geometry = GripperGeometry::new(gripper);
+    // A part symmetric about an axis (a pin) leaves the roll about it to the fit's whim: pull
+    // the approach toward the preferred direction unless the caller set a prior of their own.
+    let mut isf_params = request.isf.clone();
+    if isf_params.approach_prior.is_none() {
+        isf_params.approach_prior = Some(ApproachPrior {
+            direction: request.approach.direction,
+            weight_m: APPROACH_PRIOR_WEIGHT_M,
+        });
+    }
     let context = Context {
         surface,
         gripper,
         request,
         geometry: &geometry,
         on_bin: &on_bin,
+        isf: &isf_params,
     };
     let mut arms = vec![Arm::default(); medoids.len()];
     let mut accepted: Vec<Grasp> = Vec::new();
@@ -332,6 +349,7 @@ pub fn plan_streaming(
         isf_iterations: 0,
         fit_failures: 0,
         collision_rejections: 0,
+        bin_collisions: 0,
         reach_rejections: 0,
         duplicates: 0,
         time_to_first_s: None,
@@ -371,7 +389,11 @@ pub fn plan_streaming(
                 members[k][rng.random_range(0..members[k].len())]
             };
             virtual_pulls[k] += 1;
-            starts.push((k, start_pose(gripper, request, &points[anchor], &mut rng)));
+            let axis = local_major_axis(surface, &on_bin, &points[anchor]);
+            starts.push((
+                k,
+                start_pose(gripper, request, &points[anchor], axis, &mut rng),
+            ));
         }
         // ISF and the checks, in parallel; results are consumed in order (deterministic).
         let outcomes: Vec<(usize, Outcome, usize)> = starts
@@ -389,8 +411,9 @@ pub fn plan_streaming(
                     stats.fit_failures += 1;
                     1.0
                 }
-                Outcome::Collision => {
+                Outcome::Collision(hit) => {
                     stats.collision_rejections += 1;
+                    stats.bin_collisions += usize::from(matches!(hit, Hit::Bin));
                     0.8
                 }
                 Outcome::Unreachable => {
@@ -560,12 +583,17 @@ fn choose_arm(arms: &[Arm], virtual_pulls: &[usize]) -> usize {
     best.0
 }
 
-/// An ISF start at `anchor`: approach tilted at random within half the cone, random roll, the
-/// TCP half the reference width below the surface point, the jaw open.
+/// An ISF start at `anchor`: the approach tilted at random within half the cone; the jaw
+/// across the local part (perpendicular to the main axis of the points within 15 mm, with
+/// ±10° of jitter) on three starts in four, at a random roll otherwise; the TCP half the
+/// reference width below the surface point; the jaw open. (The paper samples the orientation
+/// at random; aligning the jaw with the local geometry saves most of the runs that would
+/// close the jaw along an elongated part.)
 fn start_pose(
     gripper: &Gripper,
     request: &PlanRequest,
     anchor: &nalgebra::Point3<f32>,
+    local_axis: Option<Vector3>,
     rng: &mut impl Rng,
 ) -> IsfStart {
     let dir = request.approach.direction;
@@ -574,9 +602,19 @@ fn start_pose(
     let ortho = any_perpendicular(&dir);
     let tilt_axis = Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(dir), azimuth) * ortho;
     let approach = Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(tilt_axis), tilt) * dir;
+    let guided = rng.random_bool(0.75);
+    let jitter = rng.random_range(-10f64.to_radians()..=10f64.to_radians());
     let roll = rng.random_range(0.0..std::f64::consts::PI);
-    let jaw = Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), roll)
-        * any_perpendicular(&approach);
+    let across = local_axis
+        .filter(|_| guided)
+        .and_then(|axis| approach.cross(&axis).try_normalize(1e-6))
+        .map(|jaw| {
+            Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), jitter) * jaw
+        });
+    let jaw = across.unwrap_or_else(|| {
+        Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), roll)
+            * any_perpendicular(&approach)
+    });
     let tcp = anchor.cast::<f64>() + approach * (0.5 * gripper.d0_m());
     // Aligning the tool's own approach and jaw axes with these directions.
     let frame = pose_from_axes(tcp, approach, jaw)
@@ -591,6 +629,34 @@ fn start_pose(
         scene_from_tool: frame * tool_axes.inverse(),
         width_m: gripper.d_max_m(),
     }
+}
+
+/// The main axis (largest spread) of the non-bin points within 15 mm of `anchor`.
+fn local_major_axis(
+    surface: &ObjectSurface,
+    on_bin: &[bool],
+    anchor: &nalgebra::Point3<f32>,
+) -> Option<Vector3> {
+    let points = surface.cloud().points();
+    let near: Vec<Vector3> = surface
+        .index()
+        .within(anchor, 0.015)
+        .into_iter()
+        .filter(|&i| !on_bin[i])
+        .map(|i| points[i].coords.cast::<f64>())
+        .collect();
+    if near.len() < 10 {
+        return None;
+    }
+    let mean = near.iter().sum::<Vector3>() / near.len() as Real;
+    let cov = near
+        .iter()
+        .fold(nalgebra::Matrix3::<Real>::zeros(), |acc, p| {
+            acc + (p - mean) * (p - mean).transpose()
+        });
+    let eig = nalgebra::SymmetricEigen::new(cov);
+    let imax = eig.eigenvalues.imax();
+    Some(eig.eigenvectors.column(imax).into_owned())
 }
 
 fn any_perpendicular(v: &Vector3) -> Vector3 {
@@ -619,7 +685,7 @@ fn same_grasp(a: &Grasp, b: &Grasp) -> bool {
 
 enum Outcome {
     FitFailed,
-    Collision,
+    Collision(Hit),
     Unreachable,
     Accepted(Box<Grasp>),
 }
@@ -631,15 +697,21 @@ struct Context<'a> {
     geometry: &'a GripperGeometry,
     /// Per cloud point, whether it lies on the declared bin's surfaces.
     on_bin: &'a [bool],
+    /// The ISF settings, with the approach prior filled in.
+    isf: &'a IsfParams,
 }
 
 /// Quality gates of a fit before it is checked further.
 const MAX_RMS_M: Real = 0.0015;
 const MIN_COVERAGE: Real = 0.05;
 /// How far each finger opens beyond contact for the approach, metres.
-const OPEN_MARGIN_M: Real = 0.004;
+const OPEN_MARGIN_M: Real = 0.005;
 /// Cloud points tolerated inside a body (sensor noise at the contacts).
 const MAX_POINTS_IN_COLLISION: usize = 3;
+/// Weight of the default approach prior, metres per unit of axis error.
+const APPROACH_PRIOR_WEIGHT_M: Real = 0.005;
+/// Clearance kept from the declared bin, metres.
+const BIN_MARGIN_M: Real = 0.001;
 /// Back-off along the approach for a colliding fit: step and number of steps.
 const BACKOFF_STEP_M: Real = 0.001;
 const MAX_BACKOFF_STEPS: usize = 4;
@@ -647,8 +719,8 @@ const MAX_BACKOFF_STEPS: usize = 4;
 impl Context<'_> {
     /// One ISF run and the checks of its result.
     fn evaluate(&self, start: &IsfStart, cluster: usize) -> (Outcome, usize) {
-        let (g, r) = (self.gripper, self.request);
-        let Ok(fit) = isf(self.surface, g, start, &r.isf) else {
+        let g = self.gripper;
+        let Ok(fit) = isf(self.surface, g, start, self.isf) else {
             return (Outcome::FitFailed, 0);
         };
         let iterations = fit.iterations_per_level.iter().sum();
@@ -656,18 +728,18 @@ impl Context<'_> {
     }
 
     /// Whether a fit fails the quality gates.
-    fn poor_fit(&self, fit: &IsfResult) -> bool {
+    fn poor_fit(&self, fit: &IsfResult, max_rms_m: Real) -> bool {
         let min_cov = fit.coverage.iter().copied().fold(Real::INFINITY, Real::min);
         // A contact width at the jaw's limit: the part is wider than the jaw opens.
         !fit.stop.is_usable()
-            || fit.rms_distance_m > MAX_RMS_M
+            || fit.rms_distance_m > max_rms_m
             || min_cov < MIN_COVERAGE
             || fit.contact_width_m >= self.gripper.d_max_m() - 1e-6
     }
 
     fn check(&self, fit: &IsfResult, cluster: usize) -> Outcome {
         let (g, r) = (self.gripper, self.request);
-        if self.poor_fit(fit) {
+        if self.poor_fit(fit, MAX_RMS_M) {
             return Outcome::FitFailed;
         }
         // Collision along the whole pick. A part seen only from above lets the fit slide down
@@ -680,6 +752,7 @@ impl Context<'_> {
             index,
             ignore: Some(self.on_bin),
             bin: r.bin.as_ref(),
+            bin_margin_m: BIN_MARGIN_M,
             max_points: MAX_POINTS_IN_COLLISION,
         };
         let approach = fit.scene_from_tool.rotation * g.approach_axis();
@@ -694,19 +767,23 @@ impl Context<'_> {
                 contact_width_m: fit.contact_width_m,
                 pregrasp_offset_m: r.pregrasp_offset_m,
             };
-            if self.geometry.check_pick(&pick, &obstacles).is_ok() {
-                break open;
-            }
+            let hit = match self.geometry.check_pick(&pick, &obstacles) {
+                Ok(()) => break open,
+                Err(hit) => hit,
+            };
             step += 1;
             if step > MAX_BACKOFF_STEPS {
-                return Outcome::Collision;
+                return Outcome::Collision(hit);
             }
             let base = backed_off.get_or_insert(fit.scene_from_tool);
             let pose =
                 nalgebra::Translation3::from(-approach * (BACKOFF_STEP_M * step as Real)) * *base;
-            match evaluate_grasp(self.surface, g, &pose, fit.width_m, &r.isf) {
-                Ok(moved) if !self.poor_fit(&moved) => fit = std::borrow::Cow::Owned(moved),
-                _ => return Outcome::Collision,
+            match evaluate_grasp(self.surface, g, &pose, fit.width_m, self.isf) {
+                // Backing off loosens the fit by design: allow twice the RMS.
+                Ok(moved) if !self.poor_fit(&moved, 2.0 * MAX_RMS_M) => {
+                    fit = std::borrow::Cow::Owned(moved)
+                }
+                _ => return Outcome::Collision(hit),
             }
         };
         let fit = fit.as_ref();
@@ -738,7 +815,7 @@ impl Context<'_> {
         let centring = segment.centroid.map_or(0.0, |c| {
             let d = c - tcp;
             let across = d - approach * d.dot(&approach);
-            (-(across.norm() / 0.015).powi(2)).exp()
+            (-(across.norm() / 0.012).powi(2)).exp()
         });
         let clearance =
             self.geometry

@@ -124,6 +124,7 @@ fn obstacles(s: &ObjectSurface) -> Obstacles<'_> {
         index: s.index(),
         ignore: None,
         bin: None,
+        bin_margin_m: 0.0,
         max_points: 3,
     }
 }

@@ -9,6 +9,8 @@ use crate::scene::{Bin, PlacedPart};
 pub(crate) const DT_S: f32 = 1.0 / 240.0;
 /// Friction coefficient between parts, bin and fingers.
 pub(crate) const FRICTION: f32 = 0.6;
+/// The typical size of a part, for rapier's length-dependent tolerances, metres.
+const LENGTH_UNIT_M: f32 = 0.05;
 /// Restitution: industrial parts barely bounce.
 pub(crate) const RESTITUTION: f32 = 0.05;
 
@@ -44,8 +46,12 @@ impl World {
                 .build();
             colliders.insert(c);
         }
+        // Parts are a few centimetres: rapier's tolerances scale with `length_unit` (its
+        // default of 1 m lets contacts sink about a millimetre, enough to bury a pin's
+        // underside in the floor and to let fingertips slip into a part).
         let params = IntegrationParameters {
             dt: DT_S,
+            length_unit: LENGTH_UNIT_M,
             ..IntegrationParameters::default()
         };
         Self {

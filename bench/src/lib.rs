@@ -1,0 +1,3 @@
+//! Workloads of the `grasp-bench` command, shared with the tests that run them in bounded form.
+
+pub mod planning;

@@ -1,0 +1,152 @@
+//! The `plan` benchmark: the planning pipeline on simulated `single`, `light` and `heavy`
+//! scenes over several seeds, with physics lift tests of the rank-1 and a random grasp.
+
+use grasp_bench::planning::{ScenarioReport, preset_name, run_scenario};
+use grasp_planner::catalogue;
+use grasp_sim::Preset;
+use serde::Serialize;
+
+/// Arguments of `grasp-bench plan`.
+#[derive(clap::Args)]
+pub struct Args {
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Scenes per preset (seeds 1..=N).
+    #[arg(long, default_value_t = 5)]
+    seeds: u64,
+    /// Grasps wanted per plan (N).
+    #[arg(long, default_value_t = 10)]
+    n: usize,
+    /// Skip the physics lift tests.
+    #[arg(long)]
+    no_lift: bool,
+    /// Print each scenario as well as the summaries.
+    #[arg(long)]
+    scenarios: bool,
+}
+
+#[derive(Serialize)]
+struct Summary {
+    preset: String,
+    scenes: usize,
+    median_points: f64,
+    median_time_to_first_ms: Option<f64>,
+    median_time_to_n_ms: Option<f64>,
+    scenes_with_n: usize,
+    mean_grasps_found: f64,
+    median_isf_runs: f64,
+    mean_collision_rejections: f64,
+    mean_reach_rejections: f64,
+    lift_success_top1: Option<f64>,
+    lift_success_random: Option<f64>,
+    median_scene_ms: f64,
+}
+
+#[derive(Serialize)]
+struct Report {
+    n: usize,
+    seeds: u64,
+    gripper: &'static str,
+    threads: usize,
+    presets: Vec<Summary>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    scenarios: Vec<ScenarioReport>,
+}
+
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    anyhow::ensure!(args.seeds > 0, "--seeds must be at least 1");
+    anyhow::ensure!(args.n > 0, "--n must be at least 1");
+    let gripper = catalogue::builtin("default")
+        .ok_or_else(|| anyhow::anyhow!("the default gripper is missing"))?;
+    let mut presets = Vec::new();
+    let mut all = Vec::new();
+    for preset in [Preset::Single, Preset::Light, Preset::Heavy] {
+        let mut rows = Vec::new();
+        for seed in 1..=args.seeds {
+            eprintln!("plan: {} seed {seed}/{}", preset_name(preset), args.seeds);
+            rows.push(run_scenario(preset, seed, &gripper, args.n, !args.no_lift)?);
+        }
+        presets.push(summarise(preset, &rows));
+        all.extend(rows);
+    }
+    let report = Report {
+        n: args.n,
+        seeds: args.seeds,
+        gripper: "default",
+        threads: std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+        presets,
+        scenarios: if args.scenarios { all } else { Vec::new() },
+    };
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6} {:>7} {:>7}",
+            "preset",
+            "scenes",
+            "first_ms",
+            "n_ms",
+            "with_n",
+            "grasps",
+            "isf_runs",
+            "coll",
+            "reach",
+            "lift_1",
+            "lift_rn"
+        );
+        let opt = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
+        for s in &report.presets {
+            println!(
+                "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7.1} {:>8.0} {:>6.1} {:>6.1} {:>7} {:>7}",
+                s.preset,
+                s.scenes,
+                opt(s.median_time_to_first_ms),
+                opt(s.median_time_to_n_ms),
+                s.scenes_with_n,
+                s.mean_grasps_found,
+                s.median_isf_runs,
+                s.mean_collision_rejections,
+                s.mean_reach_rejections,
+                opt(s.lift_success_top1.map(|v| v * 100.0)),
+                opt(s.lift_success_random.map(|v| v * 100.0)),
+            );
+        }
+    }
+    Ok(())
+}
+
+fn summarise(preset: Preset, rows: &[ScenarioReport]) -> Summary {
+    let n = rows.len() as f64;
+    let fraction = |f: fn(&ScenarioReport) -> Option<bool>| {
+        let v: Vec<bool> = rows.iter().filter_map(f).collect();
+        (!v.is_empty()).then(|| v.iter().filter(|&&b| b).count() as f64 / v.len() as f64)
+    };
+    Summary {
+        preset: preset_name(preset).to_owned(),
+        scenes: rows.len(),
+        median_points: median(rows.iter().map(|r| r.points as f64).collect()).unwrap_or(0.0),
+        median_time_to_first_ms: median(rows.iter().filter_map(|r| r.time_to_first_ms).collect()),
+        median_time_to_n_ms: median(rows.iter().filter_map(|r| r.time_to_n_ms).collect()),
+        scenes_with_n: rows.iter().filter(|r| r.time_to_n_ms.is_some()).count(),
+        mean_grasps_found: rows.iter().map(|r| r.grasps_found as f64).sum::<f64>() / n,
+        median_isf_runs: median(rows.iter().map(|r| r.isf_runs as f64).collect()).unwrap_or(0.0),
+        mean_collision_rejections: rows
+            .iter()
+            .map(|r| r.collision_rejections as f64)
+            .sum::<f64>()
+            / n,
+        mean_reach_rejections: rows.iter().map(|r| r.reach_rejections as f64).sum::<f64>() / n,
+        lift_success_top1: fraction(|r| r.lift_top1),
+        lift_success_random: fraction(|r| r.lift_random),
+        median_scene_ms: median(rows.iter().map(|r| r.scene_ms).collect()).unwrap_or(0.0),
+    }
+}
+
+fn median(mut v: Vec<f64>) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(f64::total_cmp);
+    Some(v[(v.len() - 1) / 2])
+}

@@ -1,0 +1,161 @@
+//! Planning on simulated scenes: time to the first and the N-th grasp, the planner's
+//! statistics, and whether the rank-1 grasp (and, for comparison, a random accepted one)
+//! survives the sim's physics lift test.
+
+use std::time::Instant;
+
+use grasp_planner::{
+    BinSpec, Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult, PlanStats, PlanStop, plan,
+};
+use grasp_sim::{LiftParams, Preset, SceneConfig, generate_scene, lift_test};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// One planned scene.
+#[derive(Debug, Clone, Serialize)]
+pub struct ScenarioReport {
+    /// Preset name.
+    pub preset: String,
+    /// Scene seed.
+    pub seed: u64,
+    /// Points in the merged cloud.
+    pub points: usize,
+    /// Generating the scene (physics settling and both scans), ms.
+    pub scene_ms: f64,
+    /// Building the KD-tree of the cloud, ms.
+    pub index_ms: f64,
+    /// Planning until the first accepted grasp, ms.
+    pub time_to_first_ms: Option<f64>,
+    /// Planning until N grasps, ms (absent when fewer were found).
+    pub time_to_n_ms: Option<f64>,
+    /// Grasps returned.
+    pub grasps_found: usize,
+    /// ISF runs made.
+    pub isf_runs: usize,
+    /// Runs whose fit failed.
+    pub fit_failures: usize,
+    /// Candidates rejected for collision.
+    pub collision_rejections: usize,
+    /// Candidates rejected as unreachable.
+    pub reach_rejections: usize,
+    /// Lift test of the rank-1 grasp (absent when no grasp or lifts not run).
+    pub lift_top1: Option<bool>,
+    /// Why the rank-1 lift failed.
+    pub lift_top1_failure: Option<String>,
+    /// Lift test of a uniformly drawn returned grasp.
+    pub lift_random: Option<bool>,
+}
+
+/// The planning request for a sim scene: the scene's bin declared, defaults otherwise.
+#[must_use]
+pub fn request_for(bin: &grasp_sim::Bin, n: usize, seed: u64) -> PlanRequest {
+    PlanRequest {
+        max_grasps: n,
+        seed,
+        bin: Some(BinSpec {
+            inner_min_m: bin.inner_min_m,
+            inner_max_m: bin.inner_max_m,
+            wall_thickness_m: bin.wall_thickness_m,
+        }),
+        ..PlanRequest::default()
+    }
+}
+
+/// Generates the scene `preset`/`seed`, plans `n` grasps, and (with `lift`) lift-tests the
+/// rank-1 grasp and a random returned one.
+pub fn run_scenario(
+    preset: Preset,
+    seed: u64,
+    gripper: &Gripper,
+    n: usize,
+    lift: bool,
+) -> anyhow::Result<ScenarioReport> {
+    let t = Instant::now();
+    let sim = generate_scene(&SceneConfig::new(preset, seed))?;
+    let scene_ms = ms(t);
+    let points = sim.cloud.len();
+    let t = Instant::now();
+    let surface = ObjectSurface::new(sim.cloud.clone())?;
+    let index_ms = ms(t);
+    let request = request_for(&sim.scene.bin, n, seed);
+    // A scene whose parts all bounced out of the bin leaves nothing to plan on.
+    let result = match plan(&surface, gripper, &request) {
+        Err(PlanError::EmptyRegion) => PlanResult {
+            grasps: Vec::new(),
+            stats: PlanStats {
+                isf_runs: 0,
+                isf_iterations: 0,
+                fit_failures: 0,
+                collision_rejections: 0,
+                bin_collisions: 0,
+                reach_rejections: 0,
+                duplicates: 0,
+                time_to_first_s: None,
+                elapsed_s: 0.0,
+                clustering_s: 0.0,
+                search_s: 0.0,
+                stop: PlanStop::RunBudget,
+            },
+        },
+        other => other?,
+    };
+    let s = &result.stats;
+    let (mut lift_top1, mut lift_top1_failure, mut lift_random) = (None, None, None);
+    if lift && !result.grasps.is_empty() {
+        let params = LiftParams::default();
+        let top = &result.grasps[0];
+        let outcome = lift_test(
+            &sim.scene,
+            gripper,
+            &top.scene_from_tool,
+            top.width_m,
+            &params,
+        )?;
+        lift_top1 = Some(outcome.success);
+        lift_top1_failure = outcome.failure.map(|f| f.to_string());
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xA11CE);
+        let pick = &result.grasps[rng.random_range(0..result.grasps.len())];
+        lift_random = Some(
+            lift_test(
+                &sim.scene,
+                gripper,
+                &pick.scene_from_tool,
+                pick.width_m,
+                &params,
+            )?
+            .success,
+        );
+    }
+    Ok(ScenarioReport {
+        preset: preset_name(preset).to_owned(),
+        seed,
+        points,
+        scene_ms,
+        index_ms,
+        time_to_first_ms: s.time_to_first_s.map(|v| v * 1e3),
+        time_to_n_ms: (s.stop == PlanStop::GraspsFound).then_some(s.elapsed_s * 1e3),
+        grasps_found: result.grasps.len(),
+        isf_runs: s.isf_runs,
+        fit_failures: s.fit_failures,
+        collision_rejections: s.collision_rejections,
+        reach_rejections: s.reach_rejections,
+        lift_top1,
+        lift_top1_failure,
+        lift_random,
+    })
+}
+
+/// The CLI name of a preset.
+#[must_use]
+pub fn preset_name(p: Preset) -> &'static str {
+    match p {
+        Preset::Single => "single",
+        Preset::Light => "light",
+        Preset::Heavy => "heavy",
+    }
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
