@@ -107,7 +107,7 @@ impl Default for IsfParams {
             distance_gate_m: 0.004,
             min_pairs_per_finger: 4,
             ipfo_iterations: 8,
-            min_step_m: 1e-6,
+            min_step_m: 5e-6,
             approach_prior: None,
         }
     }

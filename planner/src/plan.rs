@@ -22,7 +22,7 @@
 //! regret are pulled more, a high-regret arm's weight falls, and the bound keeps exploring.
 //!
 //! **Score** (each part in `[0, 1]`, higher is better):
-//! `0.25·fit + 0.15·coverage + 0.15·antipodality + 0.30·centring + 0.15·clearance`, where
+//! `0.20·fit + 0.20·coverage + 0.10·antipodality + 0.35·centring + 0.15·clearance`, where
 //! `fit = exp(−rms / 1 mm)` (point-to-plane RMS of the contact pairs), `coverage` = the smaller
 //! finger's contact coverage, `antipodality = (1 − n₁·n₂)/2` of the two patches' mean normals,
 //! `centring = exp(−(d / 12 mm)²)` with `d` the distance, across the approach axis, from the
@@ -30,7 +30,8 @@
 //! 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance from the open gripper's
 //! bodies to the nearest point outside that segment. Near-identical grasps (TCPs within 5 mm
 //! and orientations within 20°, a parallel jaw's 180° roll counting as the same) are
-//! suppressed, keeping the better.
+//! suppressed, keeping the better. The weights follow how well each part predicted the sim's
+//! lift outcomes (centring and coverage most, antipodality least).
 
 use std::time::Instant;
 
@@ -146,10 +147,10 @@ impl ScoreParts {
     /// The weighted score.
     #[must_use]
     pub fn total(&self) -> Real {
-        0.25 * self.fit
-            + 0.15 * self.coverage
-            + 0.15 * self.antipodality
-            + 0.30 * self.centring
+        0.20 * self.fit
+            + 0.20 * self.coverage
+            + 0.10 * self.antipodality
+            + 0.35 * self.centring
             + 0.15 * self.clearance
     }
 }
@@ -847,7 +848,8 @@ impl Context<'_> {
 }
 
 struct Segment {
-    /// Per cloud point, whether it belongs to the segment.
+    /// Per cloud point, whether it belongs to the segment or the declared bin: what the
+    /// clearance does not count.
     members: Vec<bool>,
     centroid: Option<Point3>,
 }
@@ -860,7 +862,9 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> S
     let points = surface.cloud().points();
     let index = surface.index();
     let tcp = fit.scene_from_tool.translation.vector.cast::<f32>();
-    let mut members = vec![false; points.len()];
+    // Bin points start out marked: never part of a segment, and never a neighbour either
+    // (the bin is checked exactly).
+    let mut members = on_bin.to_vec();
     let mut queue: Vec<usize> = index.within(
         &nalgebra::Point3::from(tcp),
         0.5 * fit.contact_width_m as f32 + STEP_M,
@@ -874,7 +878,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> S
         sum += points[i].coords.cast::<f64>();
         count += 1;
         for j in index.within(&points[i], STEP_M) {
-            if !members[j] && (points[j].coords - tcp).norm() <= RADIUS_M && !on_bin[j] {
+            if !members[j] && (points[j].coords - tcp).norm() <= RADIUS_M {
                 members[j] = true;
                 queue.push(j);
             }

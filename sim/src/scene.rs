@@ -4,6 +4,7 @@ use std::str::FromStr;
 
 use grasp_planner::math::Pose;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -192,9 +193,9 @@ pub(crate) fn settle(
         });
     }
 
-    // Spawn in layers over a grid of cells, each part at a random orientation, its cell's
-    // centre jittered; layers are stacked by the largest part radius so nothing starts
-    // interpenetrating.
+    // Spawn in layers over a grid of cells (in a random order, so a few parts land anywhere in
+    // the bin), each part at a random orientation, its cell's centre jittered; layers are
+    // stacked by the largest part radius so nothing starts interpenetrating.
     let mut world = World::new(bin);
     let (cols, rows) = SPAWN_GRID;
     let (lo, hi) = (bin.inner_min_m, bin.inner_max_m);
@@ -206,7 +207,9 @@ pub(crate) fn settle(
             .map(|p| bounding_radius(&p.part))
             .fold(0.0, f64::max);
         layer_z += radius + 0.005;
-        for (k, placed) in layer.iter_mut().enumerate() {
+        let mut cells: Vec<usize> = (0..cols * rows).collect();
+        cells.shuffle(&mut rng);
+        for (&k, placed) in cells.iter().zip(layer.iter_mut()) {
             let (cx, cy) = (
                 lo[0] + cell_x * ((k % cols) as f64 + 0.5),
                 lo[1] + cell_y * ((k / cols) as f64 + 0.5),
