@@ -272,7 +272,6 @@ pub fn isf(
             .map(|&i| finger_point(gripper, i, &pose, width))
             .collect();
         let mut e_s = Real::INFINITY;
-        let mut eta: Real = 0.0;
         let mut it = 0;
         stop = StopReason::IterationCap;
         // Line 6: iterate until η ∈ [1 − ε_l, 1 + ε_l] or I_l iterations.
@@ -322,7 +321,7 @@ pub fn isf(
             let (moved, step) =
                 displacement(gripper, sample, &s0, &before, before_width, &pose, width);
             e_s = moved;
-            eta = if e_sp.is_infinite() {
+            let eta = if e_sp.is_infinite() {
                 0.0
             } else if e_sp > 0.0 {
                 e_s / e_sp
@@ -334,7 +333,6 @@ pub fn isf(
                 break;
             }
         }
-        let _ = eta;
         iterations_per_level[level] = it;
     }
 

@@ -279,7 +279,7 @@ pub fn plan_streaming(
     on_grasp: &mut dyn FnMut(&Grasp) -> bool,
 ) -> Result<PlanResult, PlanError> {
     let t0 = Instant::now();
-    validate(request, gripper)?;
+    validate(request)?;
     let cloud = surface.cloud();
     let points = cloud.points();
 
@@ -460,7 +460,7 @@ pub fn plan_streaming(
     })
 }
 
-fn validate(r: &PlanRequest, gripper: &Gripper) -> Result<(), PlanError> {
+fn validate(r: &PlanRequest) -> Result<(), PlanError> {
     let bad = |name, value: Real, why| Err(PlanError::InvalidParameter { name, value, why });
     if r.max_grasps == 0 {
         return Err(PlanError::NoGraspsRequested);
@@ -533,7 +533,6 @@ fn validate(r: &PlanRequest, gripper: &Gripper) -> Result<(), PlanError> {
             ));
         }
     }
-    let _ = gripper;
     Ok(())
 }
 
