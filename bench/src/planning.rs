@@ -39,6 +39,10 @@ pub struct ScenarioReport {
     pub collision_rejections: usize,
     /// Candidates rejected as unreachable.
     pub reach_rejections: usize,
+    /// ISF time summed over the runs, ms (CPU time across threads).
+    pub isf_ms: f64,
+    /// Check time summed over the runs, ms.
+    pub checks_ms: f64,
     /// Lift test of the rank-1 grasp (absent when no grasp or lifts not run).
     pub lift_top1: Option<bool>,
     /// Why the rank-1 lift failed.
@@ -83,20 +87,7 @@ pub fn run_scenario(
     let result = match plan(&surface, gripper, &request) {
         Err(PlanError::EmptyRegion) => PlanResult {
             grasps: Vec::new(),
-            stats: PlanStats {
-                isf_runs: 0,
-                isf_iterations: 0,
-                fit_failures: 0,
-                collision_rejections: 0,
-                bin_collisions: 0,
-                reach_rejections: 0,
-                duplicates: 0,
-                time_to_first_s: None,
-                elapsed_s: 0.0,
-                clustering_s: 0.0,
-                search_s: 0.0,
-                stop: PlanStop::RunBudget,
-            },
+            stats: PlanStats::default(),
         },
         other => other?,
     };
@@ -140,6 +131,8 @@ pub fn run_scenario(
         fit_failures: s.fit_failures,
         collision_rejections: s.collision_rejections,
         reach_rejections: s.reach_rejections,
+        isf_ms: s.isf_s * 1e3,
+        checks_ms: s.checks_s * 1e3,
         lift_top1,
         lift_top1_failure,
         lift_random,

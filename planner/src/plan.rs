@@ -104,7 +104,9 @@ pub struct PlanRequest {
     pub clusters: usize,
     /// Distance of the pre-grasp pose back along the approach axis, metres.
     pub pregrasp_offset_m: Real,
-    /// ISF settings.
+    /// ISF settings. The default is the paper's but for the iteration cap `I0`, 60 instead of
+    /// 200: in a bin most runs start off any graspable surface, and those that have not
+    /// converged by then rarely become grasps, while the cap bounds what each failing run costs.
     pub isf: IsfParams,
 }
 
@@ -123,7 +125,10 @@ impl Default for PlanRequest {
             mode: Mode::Baseline,
             clusters: 6,
             pregrasp_offset_m: 0.05,
-            isf: IsfParams::default(),
+            isf: IsfParams {
+                max_iterations: PLAN_MAX_ISF_ITERATIONS,
+                ..IsfParams::default()
+            },
         }
     }
 }
@@ -179,20 +184,21 @@ pub struct Grasp {
 }
 
 /// Why planning stopped.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum PlanStop {
     /// `max_grasps` distinct grasps were found.
     GraspsFound,
     /// The time budget ran out.
     TimeBudget,
     /// The run budget ran out.
+    #[default]
     RunBudget,
     /// The caller asked to stop.
     Cancelled,
 }
 
 /// What planning did.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct PlanStats {
     /// ISF runs made.
     pub isf_runs: usize,
@@ -216,6 +222,10 @@ pub struct PlanStats {
     pub clustering_s: Real,
     /// Seconds spent in ISF runs and checks (wall time; runs go in parallel).
     pub search_s: Real,
+    /// Seconds inside ISF, summed over the runs (CPU time across threads).
+    pub isf_s: Real,
+    /// Seconds in collision, reach and scoring checks, summed over the runs.
+    pub checks_s: Real,
     /// Why it stopped.
     pub stop: PlanStop,
 }
@@ -346,18 +356,8 @@ pub fn plan_streaming(
     let mut arms = vec![Arm::default(); medoids.len()];
     let mut accepted: Vec<Grasp> = Vec::new();
     let mut stats = PlanStats {
-        isf_runs: 0,
-        isf_iterations: 0,
-        fit_failures: 0,
-        collision_rejections: 0,
-        bin_collisions: 0,
-        reach_rejections: 0,
-        duplicates: 0,
-        time_to_first_s: None,
-        elapsed_s: 0.0,
         clustering_s,
-        search_s: 0.0,
-        stop: PlanStop::RunBudget,
+        ..PlanStats::default()
     };
     let batch = 2 * rayon::current_num_threads().max(1);
     let search_start = Instant::now();
@@ -397,16 +397,24 @@ pub fn plan_streaming(
             ));
         }
         // ISF and the checks, in parallel; results are consumed in order (deterministic).
-        let outcomes: Vec<(usize, Outcome, usize)> = starts
+        let outcomes: Vec<(usize, Evaluated)> = starts
             .par_iter()
-            .map(|(k, start)| {
-                let (outcome, iterations) = context.evaluate(start, *k);
-                (*k, outcome, iterations)
-            })
+            .map(|(k, start)| (*k, context.evaluate(start, *k)))
             .collect();
-        for (k, outcome, iterations) in outcomes {
+        for (
+            k,
+            Evaluated {
+                outcome,
+                iterations,
+                isf_s,
+                checks_s,
+            },
+        ) in outcomes
+        {
             stats.isf_runs += 1;
             stats.isf_iterations += iterations;
+            stats.isf_s += isf_s;
+            stats.checks_s += checks_s;
             let regret = match &outcome {
                 Outcome::FitFailed => {
                     stats.fit_failures += 1;
@@ -690,6 +698,14 @@ enum Outcome {
     Accepted(Box<Grasp>),
 }
 
+/// One run's outcome, its ISF iterations and where its time went.
+struct Evaluated {
+    outcome: Outcome,
+    iterations: usize,
+    isf_s: Real,
+    checks_s: Real,
+}
+
 struct Context<'a> {
     surface: &'a ObjectSurface,
     gripper: &'a Gripper,
@@ -700,6 +716,9 @@ struct Context<'a> {
     /// The ISF settings, with the approach prior filled in.
     isf: &'a IsfParams,
 }
+
+/// The planner's default ISF iteration cap `I0` (see `PlanRequest::isf`).
+pub const PLAN_MAX_ISF_ITERATIONS: usize = 60;
 
 /// Quality gates of a fit before it is checked further.
 const MAX_RMS_M: Real = 0.0015;
@@ -718,13 +737,25 @@ const MAX_BACKOFF_STEPS: usize = 4;
 
 impl Context<'_> {
     /// One ISF run and the checks of its result.
-    fn evaluate(&self, start: &IsfStart, cluster: usize) -> (Outcome, usize) {
-        let g = self.gripper;
-        let Ok(fit) = isf(self.surface, g, start, self.isf) else {
-            return (Outcome::FitFailed, 0);
+    fn evaluate(&self, start: &IsfStart, cluster: usize) -> Evaluated {
+        let t = Instant::now();
+        let Ok(fit) = isf(self.surface, self.gripper, start, self.isf) else {
+            return Evaluated {
+                outcome: Outcome::FitFailed,
+                iterations: 0,
+                isf_s: t.elapsed().as_secs_f64(),
+                checks_s: 0.0,
+            };
         };
-        let iterations = fit.iterations_per_level.iter().sum();
-        (self.check(&fit, cluster), iterations)
+        let isf_s = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let outcome = self.check(&fit, cluster);
+        Evaluated {
+            outcome,
+            iterations: fit.iterations_per_level.iter().sum(),
+            isf_s,
+            checks_s: t.elapsed().as_secs_f64(),
+        }
     }
 
     /// Whether a fit fails the quality gates.
