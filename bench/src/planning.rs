@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use grasp_planner::{
-    BinSpec, Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult, PlanStats, PlanStop, plan,
+    Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult, PlanStats, PlanStop, plan,
 };
 use grasp_sim::{LiftParams, Preset, SceneConfig, generate_scene, lift_test};
 use rand::{Rng, SeedableRng};
@@ -57,11 +57,7 @@ pub fn request_for(bin: &grasp_sim::Bin, n: usize, seed: u64) -> PlanRequest {
     PlanRequest {
         max_grasps: n,
         seed,
-        bin: Some(BinSpec {
-            inner_min_m: bin.inner_min_m,
-            inner_max_m: bin.inner_max_m,
-            wall_thickness_m: bin.wall_thickness_m,
-        }),
+        bin: Some(bin.spec()),
         ..PlanRequest::default()
     }
 }

@@ -2,6 +2,7 @@
 
 use std::str::FromStr;
 
+use grasp_planner::BinSpec;
 use grasp_planner::math::Pose;
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use rand::seq::SliceRandom;
@@ -35,27 +36,24 @@ impl Default for Bin {
 }
 
 impl Bin {
-    /// The floor and four walls as `(centre, half extents)` boxes.
+    /// The bin as the planner declares it.
+    #[must_use]
+    pub fn spec(&self) -> BinSpec {
+        BinSpec {
+            inner_min_m: self.inner_min_m,
+            inner_max_m: self.inner_max_m,
+            wall_thickness_m: self.wall_thickness_m,
+        }
+    }
+
+    /// The floor and four walls as `(centre, half extents)` boxes (the planner's geometry).
     #[must_use]
     pub fn boxes(&self) -> Vec<([f64; 3], [f64; 3])> {
-        let (lo, hi, t) = (self.inner_min_m, self.inner_max_m, self.wall_thickness_m);
-        let c = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
-        let half = [
-            (hi[0] - lo[0]) / 2.0,
-            (hi[1] - lo[1]) / 2.0,
-            (hi[2] - lo[2]) / 2.0,
-        ];
-        let zc = (lo[2] + hi[2]) / 2.0;
-        vec![
-            (
-                [c[0], c[1], lo[2] - t / 2.0],
-                [half[0] + t, half[1] + t, t / 2.0],
-            ),
-            ([lo[0] - t / 2.0, c[1], zc], [t / 2.0, half[1] + t, half[2]]),
-            ([hi[0] + t / 2.0, c[1], zc], [t / 2.0, half[1] + t, half[2]]),
-            ([c[0], lo[1] - t / 2.0, zc], [half[0], t / 2.0, half[2]]),
-            ([c[0], hi[1] + t / 2.0, zc], [half[0], t / 2.0, half[2]]),
-        ]
+        self.spec()
+            .boxes()
+            .into_iter()
+            .map(|(c, h)| (c.coords.into(), h.into()))
+            .collect()
     }
 
     /// Whether a point lies inside the inner box (horizontally, and between floor and rim + `above_m`).
