@@ -272,6 +272,7 @@ pub fn isf(
             .map(|&i| finger_point(gripper, i, &pose, width))
             .collect();
         let mut e_s = Real::INFINITY;
+        let mut searching_for = 0usize;
         let mut it = 0;
         stop = StopReason::IterationCap;
         // Line 6: iterate until η ∈ [1 − ε_l, 1 + ε_l] or I_l iterations.
@@ -297,6 +298,27 @@ pub fn isf(
                 .any(|&c| c < params.min_pairs_per_finger);
             if searching {
                 width = gripper.d_max_m();
+                searching_for += 1;
+                // A finger that has not found the surface in a few iterations with the jaw open
+                // will not: most starts in a bin land beside any graspable surface, and ending
+                // them here saves most of what they cost.
+                if searching_for > MAX_SEARCH_ITERATIONS {
+                    let (finger, &pairs) = work
+                        .per_finger
+                        .iter()
+                        .enumerate()
+                        .min_by_key(|(_, c)| **c)
+                        .unwrap_or((0, &0));
+                    stop = StopReason::TooFewCorrespondences {
+                        level,
+                        finger,
+                        pairs,
+                    };
+                    iterations_per_level[level] = it;
+                    break 'levels;
+                }
+            } else {
+                searching_for = 0;
             }
             // Line 10: IPFO solves (R*, t*, δd*) on the fixed pairs.
             let before = pose;
@@ -645,6 +667,9 @@ fn palm_step(
     *pose = nalgebra::Translation3::from(c + tau) * rot * nalgebra::Translation3::from(-c) * *pose;
     true
 }
+
+/// Iterations a level may hold the jaw open for a finger without pairs before the run fails.
+const MAX_SEARCH_ITERATIONS: usize = 3;
 
 /// Largest rotation of one palm step, radians.
 const MAX_ROTATION_STEP_RAD: Real = 0.1;
