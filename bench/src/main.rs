@@ -23,7 +23,7 @@ enum Command {
     Isf(isf::Args),
     /// The planning pipeline on simulated single/light/heavy scenes, with physics lift tests.
     Plan(plan_cmd::Args),
-    /// End-to-end PlanGrasps latency over gRPC on loopback for heavy scenes, and the
+    /// End-to-end `PlanGrasps` latency over gRPC on loopback for heavy scenes, and the
     /// decode + KD-tree floor measured in the same run.
     Serve(serve::Args),
 }

@@ -17,12 +17,12 @@ fn kernels(c: &mut Criterion) {
         })
         .collect();
     c.bench_function("kdtree_build_200k", |b| {
-        b.iter(|| PointIndex::build(std::hint::black_box(&big)))
+        b.iter(|| PointIndex::build(std::hint::black_box(&big)));
     });
     let index = PointIndex::build(pin.points());
     let q = nalgebra::Point3::new(0.011f32, 0.002, 0.001);
     c.bench_function("kdtree_nearest_50k", |b| {
-        b.iter(|| index.nearest(std::hint::black_box(&q)))
+        b.iter(|| index.nearest(std::hint::black_box(&q)));
     });
 
     let gripper = catalogue::builtin("default").expect("built-in");
@@ -38,7 +38,7 @@ fn kernels(c: &mut Criterion) {
     };
     let params = IsfParams::default();
     c.bench_function("isf_run_pin_50k", |b| {
-        b.iter(|| isf(&surface, &gripper, std::hint::black_box(&start), &params))
+        b.iter(|| isf(&surface, &gripper, std::hint::black_box(&start), &params));
     });
 }
 

@@ -37,7 +37,11 @@ fn jaw_bodies(sign: Real, inner_x_m: Real, tip_z_m: Real) -> Vec<BodySpec> {
     let thickness = 0.006;
     let (z0, z1) = (-FINGER_LENGTH_M, tip_z_m);
     vec![BodySpec::Box {
-        center_m: [sign * (inner_x_m + thickness / 2.0), 0.0, (z0 + z1) / 2.0],
+        center_m: [
+            sign * (inner_x_m + thickness / 2.0),
+            0.0,
+            f64::midpoint(z0, z1),
+        ],
         half_extents_m: [thickness / 2.0, PAD_BREADTH_M / 2.0, (z1 - z0) / 2.0],
     }]
 }

@@ -266,10 +266,9 @@ fn support_points(points: &[Point3]) -> Vec<Point3> {
                 if let Some(p) = points
                     .iter()
                     .max_by(|a, b| a.coords.dot(&d).total_cmp(&b.coords.dot(&d)))
+                    && !out.contains(p)
                 {
-                    if !out.contains(p) {
-                        out.push(*p);
-                    }
+                    out.push(*p);
                 }
             }
         }

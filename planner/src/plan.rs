@@ -434,23 +434,20 @@ pub fn plan_streaming(
             arms[k].pulls += 1;
             arms[k].regret_sum += regret;
             if let Outcome::Accepted(grasp) = outcome {
-                match accepted.iter().position(|a| same_grasp(a, &grasp)) {
-                    Some(i) => {
-                        stats.duplicates += 1;
-                        if grasp.score > accepted[i].score {
-                            accepted[i] = *grasp;
-                        }
+                if let Some(i) = accepted.iter().position(|a| same_grasp(a, &grasp)) {
+                    stats.duplicates += 1;
+                    if grasp.score > accepted[i].score {
+                        accepted[i] = *grasp;
                     }
-                    None => {
-                        stats
-                            .time_to_first_s
-                            .get_or_insert(t0.elapsed().as_secs_f64());
-                        let keep_going = on_grasp(&grasp);
-                        accepted.push(*grasp);
-                        if !keep_going {
-                            stats.stop = PlanStop::Cancelled;
-                            break 'search;
-                        }
+                } else {
+                    stats
+                        .time_to_first_s
+                        .get_or_insert(t0.elapsed().as_secs_f64());
+                    let keep_going = on_grasp(&grasp);
+                    accepted.push(*grasp);
+                    if !keep_going {
+                        stats.stop = PlanStop::Cancelled;
+                        break 'search;
                     }
                 }
             }
@@ -482,10 +479,10 @@ fn validate(r: &PlanRequest) -> Result<(), PlanError> {
     if r.clusters == 0 {
         return bad("clusters", 0.0, "must be at least 1");
     }
-    if let Some(b) = r.time_budget_s {
-        if !(b.is_finite() && b > 0.0) {
-            return bad("time_budget_s", b, "must be a positive number of seconds");
-        }
+    if let Some(b) = r.time_budget_s
+        && !(b.is_finite() && b > 0.0)
+    {
+        return bad("time_budget_s", b, "must be a positive number of seconds");
     }
     if !(r.pregrasp_offset_m.is_finite() && r.pregrasp_offset_m >= 0.0) {
         return bad(
@@ -507,12 +504,12 @@ fn validate(r: &PlanRequest) -> Result<(), PlanError> {
             "must be between 0 and pi",
         );
     }
-    if let Some(region) = &r.region {
-        if !region.is_valid() {
-            return Err(PlanError::Contradiction(
-                "region: min must be below max on every axis".into(),
-            ));
-        }
+    if let Some(region) = &r.region
+        && !region.is_valid()
+    {
+        return Err(PlanError::Contradiction(
+            "region: min must be below max on every axis".into(),
+        ));
     }
     if let Some(ws) = &r.workspace {
         if !ws.is_valid() {
@@ -520,12 +517,12 @@ fn validate(r: &PlanRequest) -> Result<(), PlanError> {
                 "workspace: min must be below max on every axis".into(),
             ));
         }
-        if let Some(region) = &r.region {
-            if (0..3).any(|k| region.max[k] < ws.min[k] || region.min[k] > ws.max[k]) {
-                return Err(PlanError::Contradiction(
-                    "the region of interest lies entirely outside the workspace".into(),
-                ));
-            }
+        if let Some(region) = &r.region
+            && (0..3).any(|k| region.max[k] < ws.min[k] || region.min[k] > ws.max[k])
+        {
+            return Err(PlanError::Contradiction(
+                "the region of interest lies entirely outside the workspace".into(),
+            ));
         }
     }
     if let Some(bin) = &r.bin {
@@ -812,7 +809,7 @@ impl Context<'_> {
             match evaluate_grasp(self.surface, g, &pose, fit.width_m, self.isf) {
                 // Backing off loosens the fit by design: allow twice the RMS.
                 Ok(moved) if !self.poor_fit(&moved, 2.0 * MAX_RMS_M) => {
-                    fit = std::borrow::Cow::Owned(moved)
+                    fit = std::borrow::Cow::Owned(moved);
                 }
                 _ => return Outcome::Collision(hit),
             }
@@ -835,10 +832,10 @@ impl Context<'_> {
                 return Outcome::Unreachable;
             }
         }
-        if let Some(robot) = &r.robot {
-            if robot.inverse(&pose).is_empty() || robot.inverse(&pregrasp).is_empty() {
-                return Outcome::Unreachable;
-            }
+        if let Some(robot) = &r.robot
+            && (robot.inverse(&pose).is_empty() || robot.inverse(&pregrasp).is_empty())
+        {
+            return Outcome::Unreachable;
         }
         // Stability terms.
         let segment = local_segment(self.surface, fit, self.on_bin);

@@ -84,7 +84,7 @@ fn contradictions_name_the_field() {
     );
     check(
         "normals count",
-        |s| s.fingers[0].surface.normals.pop().map(|_| ()).unwrap_or(()),
+        |s| s.fingers[0].surface.normals.pop().map_or((), |_| ()),
         "fingers[0].surface has",
     );
     check(
@@ -117,7 +117,7 @@ fn contradictions_name_the_field() {
         |s| {
             s.palm.push(BodySpec::Hull {
                 points_m: vec![[0.0; 3], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [1.0, 1.0, 0.0]],
-            })
+            });
         },
         "palm[1]",
     );
@@ -128,7 +128,7 @@ fn contradictions_name_the_field() {
                 vertices_m: vec![],
                 triangles: vec![],
                 spacing_m: 0.001,
-            })
+            });
         },
         "not both",
     );

@@ -128,8 +128,8 @@ impl StereoCamera {
     #[must_use]
     pub fn default_pair(bin: &Bin) -> [Self; 2] {
         let c = Point3::new(
-            (bin.inner_min_m[0] + bin.inner_max_m[0]) / 2.0,
-            (bin.inner_min_m[1] + bin.inner_max_m[1]) / 2.0,
+            f64::midpoint(bin.inner_min_m[0], bin.inner_max_m[0]),
+            f64::midpoint(bin.inner_min_m[1], bin.inner_max_m[1]),
             bin.inner_min_m[2],
         );
         [

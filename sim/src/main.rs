@@ -50,7 +50,7 @@ enum Command {
         /// Scene directory.
         #[arg(long)]
         scene: PathBuf,
-        /// Grasp JSON: {"gripper", "position_m", "rotation_xyzw", "width_m"}.
+        /// Grasp JSON: {"gripper", "`position_m`", "`rotation_xyzw`", "`width_m`"}.
         #[arg(long)]
         grasp: PathBuf,
         /// Closing force bound, newtons.
@@ -107,18 +107,17 @@ fn main() -> Result<()> {
         } => {
             let scene = read_scene_dir(&scene)?;
             let grasp = GraspFile::read(&grasp)?;
-            let gripper = match grasp_planner::catalogue::builtin(&grasp.gripper) {
-                Some(g) => g,
-                None => {
-                    let text = std::fs::read_to_string(&grasp.gripper).with_context(|| {
-                        format!(
-                            "gripper {:?} is neither a built-in name nor a readable TOML file",
-                            grasp.gripper
-                        )
-                    })?;
-                    Gripper::from_toml(&text)
-                        .with_context(|| format!("gripper file {}", grasp.gripper))?
-                }
+            let gripper = if let Some(g) = grasp_planner::catalogue::builtin(&grasp.gripper) {
+                g
+            } else {
+                let text = std::fs::read_to_string(&grasp.gripper).with_context(|| {
+                    format!(
+                        "gripper {:?} is neither a built-in name nor a readable TOML file",
+                        grasp.gripper
+                    )
+                })?;
+                Gripper::from_toml(&text)
+                    .with_context(|| format!("gripper file {}", grasp.gripper))?
             };
             let mut params = LiftParams::default();
             if let Some(f) = grip_force_n {
