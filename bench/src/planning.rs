@@ -76,7 +76,7 @@ pub fn run_scenario(
     let scene_ms = ms(t);
     let points = sim.cloud.len();
     let t = Instant::now();
-    let surface = ObjectSurface::new(sim.cloud.clone())?;
+    let surface = ObjectSurface::new(sim.cloud)?;
     let index_ms = ms(t);
     let request = request_for(&sim.scene.bin, n, seed);
     // A scene whose parts all bounced out of the bin leaves nothing to plan on.

@@ -229,6 +229,21 @@ impl PointCloud {
         if self.is_empty() {
             return Err(CloudError::Empty);
         }
+        let index = PointIndex::build(&self.points);
+        self.estimate_normals_with(&index, k, viewpoint)
+    }
+
+    /// [`Self::estimate_normals`] with a KD-tree the caller already built over these points
+    /// (so that indexing a cloud for planning builds its tree once).
+    pub fn estimate_normals_with(
+        &mut self,
+        index: &PointIndex,
+        k: usize,
+        viewpoint: Point3<f32>,
+    ) -> Result<(), CloudError> {
+        if self.is_empty() {
+            return Err(CloudError::Empty);
+        }
         if k < 3 {
             return Err(CloudError::InvalidParameter {
                 name: "k",
@@ -236,7 +251,6 @@ impl PointCloud {
                 why: "PCA needs at least 3 neighbours",
             });
         }
-        let index = PointIndex::build(&self.points);
         let k = k.min(self.len());
         let normals = self
             .points

@@ -37,6 +37,23 @@ impl ObjectSurface {
         Ok(Self { cloud, index })
     }
 
+    /// Indexes a cloud, estimating its normals first if it has none (see
+    /// [`PointCloud::estimate_normals`]); the KD-tree is built once and serves both.
+    pub fn with_normals_estimated(
+        mut cloud: PointCloud,
+        k: usize,
+        viewpoint: nalgebra::Point3<f32>,
+    ) -> Result<Self, CloudError> {
+        if cloud.is_empty() {
+            return Err(CloudError::Empty);
+        }
+        let index = PointIndex::build(cloud.points());
+        if cloud.normals().is_none() {
+            cloud.estimate_normals_with(&index, k, viewpoint)?;
+        }
+        Ok(Self { cloud, index })
+    }
+
     /// The cloud.
     #[must_use]
     pub fn cloud(&self) -> &PointCloud {

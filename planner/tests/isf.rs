@@ -281,6 +281,24 @@ fn bad_clouds_are_errors() {
 }
 
 #[test]
+fn normals_estimated_on_the_index_match_a_separate_estimate() {
+    let given = synthetic::cylinder(PIN_RADIUS_M, 0.06, 0.001, false);
+    let bare = PointCloud::new(given.points().to_vec()).unwrap();
+    let viewpoint = Point3::new(0.0, 0.0, 1.0);
+    let mut separate = bare.clone();
+    separate.estimate_normals(10, viewpoint).unwrap();
+    let surface = ObjectSurface::with_normals_estimated(bare, 10, viewpoint).unwrap();
+    assert_eq!(surface.cloud(), &separate);
+    // Normals already present are kept; an empty cloud is still an error.
+    let kept = ObjectSurface::with_normals_estimated(given.clone(), 10, viewpoint).unwrap();
+    assert_eq!(kept.cloud(), &given);
+    assert_eq!(
+        ObjectSurface::with_normals_estimated(PointCloud::default(), 10, viewpoint).unwrap_err(),
+        CloudError::Empty
+    );
+}
+
+#[test]
 fn bad_parameters_and_starts_are_errors() {
     let g = default_gripper();
     let surface = pin();

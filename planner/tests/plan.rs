@@ -6,7 +6,7 @@ mod common;
 
 use common::top_down;
 use grasp_planner::collision::{GripperGeometry, Hit, Obstacles, Pick};
-use grasp_planner::math::{Point3, Pose, Real, Vector3};
+use grasp_planner::math::{Pose, Real, Vector3};
 use grasp_planner::reach::RobotModel;
 use grasp_planner::{
     Aabb, ApproachConstraint, BinSpec, Mode, ObjectSurface, PlanError, PlanRequest, PlanStop,
@@ -400,5 +400,4 @@ fn lr_mate_forward_kinematics_matches_published_dimensions() {
     }
     // Out of reach: 1.5 m away.
     assert!(robot.inverse(&top_down([1.5, 0.0, 0.1], 0.0)).is_empty());
-    let _ = Point3::origin();
 }

@@ -190,16 +190,12 @@ impl Shared {
         let started = Instant::now();
         let decoded = convert::decode_cloud(request.cloud.as_ref(), self.max_points)?;
         let points = decoded.cloud.len();
-        let mut cloud = decoded.cloud;
-        if cloud.normals().is_none() {
-            cloud
-                .estimate_normals(decoded.normal_neighbours, decoded.viewpoint_m)
-                .map_err(|e| convert::ConversionError::Invalid {
-                    field: "cloud".into(),
-                    why: e.to_string(),
-                })?;
-        }
-        let surface = ObjectSurface::new(cloud).map_err(|e| convert::ConversionError::Invalid {
+        let surface = ObjectSurface::with_normals_estimated(
+            decoded.cloud,
+            decoded.normal_neighbours,
+            decoded.viewpoint_m,
+        )
+        .map_err(|e| convert::ConversionError::Invalid {
             field: "cloud".into(),
             why: e.to_string(),
         })?;
