@@ -1,7 +1,7 @@
 //! The `plan` benchmark: the planning pipeline on simulated `single`, `light` and `heavy`
 //! scenes over several seeds, with physics lift tests of the rank-1 and a random grasp.
 
-use grasp_bench::planning::{ScenarioReport, preset_name, run_scenario};
+use grasp_bench::planning::{DEFAULT_PARTS, ScenarioReport, preset_name, run_scenario};
 use grasp_planner::catalogue;
 use grasp_sim::Preset;
 use serde::Serialize;
@@ -24,6 +24,10 @@ pub struct Args {
     /// Print each scenario as well as the summaries.
     #[arg(long)]
     scenarios: bool,
+    /// Library parts the bins are filled from, comma-separated, or `all` for the whole
+    /// library. The default is the part the default gripper is shaped for.
+    #[arg(long, value_delimiter = ',', default_values_t = DEFAULT_PARTS.iter().map(|s| (*s).to_owned()))]
+    parts: Vec<String>,
 }
 
 #[derive(Serialize)]
@@ -48,6 +52,7 @@ struct Report {
     n: usize,
     seeds: u64,
     gripper: &'static str,
+    parts: Vec<String>,
     threads: usize,
     presets: Vec<Summary>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
@@ -59,13 +64,32 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.n > 0, "--n must be at least 1");
     let gripper = catalogue::builtin("default")
         .ok_or_else(|| anyhow::anyhow!("the default gripper is missing"))?;
+    let parts: Vec<String> = if args.parts.iter().any(|p| p == "all") {
+        Vec::new()
+    } else {
+        args.parts.clone()
+    };
+    for name in &parts {
+        anyhow::ensure!(
+            grasp_sim::parts::template_names().contains(&name.as_str()),
+            "unknown part {name:?} in --parts; known parts: {}",
+            grasp_sim::parts::template_names().join(", ")
+        );
+    }
     let mut presets = Vec::new();
     let mut all = Vec::new();
     for preset in [Preset::Single, Preset::Light, Preset::Heavy] {
         let mut rows = Vec::new();
         for seed in 1..=args.seeds {
             eprintln!("plan: {} seed {seed}/{}", preset_name(preset), args.seeds);
-            rows.push(run_scenario(preset, seed, &gripper, args.n, !args.no_lift)?);
+            rows.push(run_scenario(
+                preset,
+                seed,
+                &parts,
+                &gripper,
+                args.n,
+                !args.no_lift,
+            )?);
         }
         presets.push(summarise(preset, &rows));
         all.extend(rows);
@@ -74,6 +98,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         n: args.n,
         seeds: args.seeds,
         gripper: "default",
+        parts: if parts.is_empty() {
+            vec!["all".to_owned()]
+        } else {
+            parts
+        },
         threads: std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
         presets,
         scenarios: if args.scenarios { all } else { Vec::new() },

@@ -35,8 +35,12 @@ pub struct ScenarioReport {
     pub isf_runs: usize,
     /// Runs whose fit failed.
     pub fit_failures: usize,
+    /// Accepted fits that duplicated a grasp already found.
+    pub duplicates: usize,
     /// Candidates rejected for collision.
     pub collision_rejections: usize,
+    /// Of those, the ones that hit the declared bin.
+    pub bin_collisions: usize,
     /// Candidates rejected as unreachable.
     pub reach_rejections: usize,
     /// ISF time summed over the runs, ms (CPU time across threads).
@@ -62,17 +66,34 @@ pub fn request_for(bin: &grasp_sim::Bin, n: usize, seed: u64) -> PlanRequest {
     }
 }
 
-/// Generates the scene `preset`/`seed`, plans `n` grasps, and (with `lift`) lift-tests the
-/// rank-1 grasp and a random returned one.
+/// The parts a bin holds in the benchmark by default: the part the default gripper's fingertips
+/// are shaped for (10 mm-radius grooves, a 20 mm pin), as in a cell whose gripper is customised
+/// to its part.
+pub const DEFAULT_PARTS: &[&str] = &["pin_d20"];
+
+/// The scene configuration for `preset`/`seed` with parts drawn from `parts` (library template
+/// names; empty = the whole library).
+#[must_use]
+pub fn scene_config(preset: Preset, seed: u64, parts: &[String]) -> SceneConfig {
+    let mut config = SceneConfig::new(preset, seed);
+    if !parts.is_empty() {
+        config.templates = parts.to_vec();
+    }
+    config
+}
+
+/// Generates the scene `preset`/`seed` from `parts` (see [`scene_config`]), plans `n` grasps,
+/// and (with `lift`) lift-tests the rank-1 grasp and a random returned one.
 pub fn run_scenario(
     preset: Preset,
     seed: u64,
+    parts: &[String],
     gripper: &Gripper,
     n: usize,
     lift: bool,
 ) -> anyhow::Result<ScenarioReport> {
     let t = Instant::now();
-    let sim = generate_scene(&SceneConfig::new(preset, seed))?;
+    let sim = generate_scene(&scene_config(preset, seed, parts))?;
     let scene_ms = ms(t);
     let points = sim.cloud.len();
     let t = Instant::now();
@@ -125,7 +146,9 @@ pub fn run_scenario(
         grasps_found: result.grasps.len(),
         isf_runs: s.isf_runs,
         fit_failures: s.fit_failures,
+        duplicates: s.duplicates,
         collision_rejections: s.collision_rejections,
+        bin_collisions: s.bin_collisions,
         reach_rejections: s.reach_rejections,
         isf_ms: s.isf_s * 1e3,
         checks_ms: s.checks_s * 1e3,

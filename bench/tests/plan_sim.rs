@@ -7,11 +7,24 @@ use grasp_bench::planning::request_for;
 use grasp_planner::{ObjectSurface, catalogue, plan};
 use grasp_sim::{LiftParams, Preset, SceneConfig, SimScene, generate_scene, lift_test};
 
-fn pin_scene(seed: u64) -> SimScene {
+fn single_part_scene(part: &str, seed: u64) -> SimScene {
     let mut config = SceneConfig::new(Preset::Single, seed);
-    config.templates = vec!["pin_d20".into()];
+    config.templates = vec![part.into()];
     generate_scene(&config).unwrap()
 }
+
+/// Distance from the first part's centre to the nearest bin wall, horizontally.
+fn part_to_wall_m(sim: &SimScene) -> f64 {
+    let (p, bin) = (&sim.scene.parts[0].position_m, &sim.scene.bin);
+    (0..2)
+        .map(|i| (p[i] - bin.inner_min_m[i]).min(bin.inner_max_m[i] - p[i]))
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// Parts lying closer than this to a wall leave the open gripper little room: the 70 mm palm
+/// meets the wall and the wall shadows one camera. The single-part tests skip them; the
+/// bin-wall tests cover that case.
+const AWAY_FROM_WALL_M: f64 = 0.060;
 
 fn seeds() -> std::ops::RangeInclusive<u64> {
     if std::env::var_os("GRASP_SIM_LONG").is_some() {
@@ -26,7 +39,10 @@ fn a_single_pin_in_the_bin_yields_distinct_lifting_grasps() {
     let gripper = catalogue::builtin("default").unwrap();
     let (mut lifted, mut tried) = (0, 0);
     for seed in seeds() {
-        let sim = pin_scene(seed);
+        let sim = single_part_scene("pin_d20", seed);
+        if part_to_wall_m(&sim) < AWAY_FROM_WALL_M {
+            continue;
+        }
         let part = &sim.scene.parts[0];
         let surface = ObjectSurface::new(sim.cloud.clone()).unwrap();
         let result = plan(&surface, &gripper, &request_for(&sim.scene.bin, 10, seed)).unwrap();
@@ -62,6 +78,7 @@ fn a_single_pin_in_the_bin_yields_distinct_lifting_grasps() {
             .success,
         );
     }
+    assert!(tried >= 1, "no scene with the pin away from the walls");
     assert!(
         lifted * 2 >= tried,
         "the top grasp lifted the pin in {lifted} of {tried} scenes"
@@ -81,4 +98,110 @@ fn same_seed_same_grasps_on_a_sim_scene() {
     let b = plan(&surface, &gripper, &request).unwrap();
     assert_eq!(a.grasps, b.grasps);
     assert_eq!(a.stats.isf_runs, 60);
+}
+
+#[test]
+fn a_single_rod_in_the_bin_yields_ten_distinct_reachable_grasps() {
+    // A 60 mm pin lying on the floor holds 5–13 grasps 5 mm / 20° apart for this gripper (a
+    // 16 mm pad, fingertips that reach 7.7 mm below the groove centre, only the upper half of
+    // the part in view); a 100 mm rod away from the walls holds more than ten.
+    let gripper = catalogue::builtin("default").unwrap();
+    let robot =
+        grasp_planner::RobotModel::lr_mate_200id_7l(grasp_planner::math::Pose::identity(), 0.16);
+    let last_seed = if std::env::var_os("GRASP_SIM_LONG").is_some() {
+        12
+    } else {
+        3
+    };
+    let mut tested = 0;
+    for seed in 1..=last_seed {
+        let mut config = SceneConfig::new(Preset::Single, seed);
+        config.templates = vec!["rod_d20".into()];
+        let sim = generate_scene(&config).unwrap();
+        let part = &sim.scene.parts[0];
+        let bin = &sim.scene.bin;
+        let to_wall = (0..2)
+            .map(|i| {
+                (part.position_m[i] - bin.inner_min_m[i])
+                    .min(bin.inner_max_m[i] - part.position_m[i])
+            })
+            .fold(f64::INFINITY, f64::min);
+        if to_wall < 0.060 {
+            continue;
+        }
+        tested += 1;
+        let half_length = part.part.dimensions_m["length_m"] / 2.0;
+        let surface = ObjectSurface::new(sim.cloud.clone()).unwrap();
+        // Twice the default run budget: on a lone part most runs converge onto grasps already
+        // found, and ten distinct ones take 300–600 runs.
+        let request = grasp_planner::PlanRequest {
+            robot: Some(robot.clone()),
+            max_isf_runs: 600,
+            ..request_for(&sim.scene.bin, 10, seed)
+        };
+        let result = plan(&surface, &gripper, &request).unwrap();
+        assert_eq!(
+            result.grasps.len(),
+            10,
+            "seed {seed}: {} grasps, {:?}",
+            result.grasps.len(),
+            result.stats
+        );
+        for (i, g) in result.grasps.iter().enumerate() {
+            let local = part.pose().inverse() * g.scene_from_tool;
+            let t = local.translation.vector;
+            assert!(
+                // On the rod: near its axis, the TCP at most 5 mm past an end (the pad half on).
+                t.x.hypot(t.y) < 0.006 && t.z.abs() < half_length + 0.005,
+                "seed {seed}: grasp {i} off the rod at {:?} mm",
+                t * 1e3
+            );
+            assert!(!robot.inverse(&g.scene_from_tool).is_empty());
+            for (j, h) in result.grasps.iter().enumerate().take(i) {
+                let apart = (g.scene_from_tool.translation.vector
+                    - h.scene_from_tool.translation.vector)
+                    .norm();
+                let flip = nalgebra::UnitQuaternion::from_axis_angle(
+                    &nalgebra::Vector3::z_axis(),
+                    std::f64::consts::PI,
+                );
+                let turned = g
+                    .scene_from_tool
+                    .rotation
+                    .angle_to(&h.scene_from_tool.rotation)
+                    .min(
+                        g.scene_from_tool
+                            .rotation
+                            .angle_to(&(h.scene_from_tool.rotation * flip)),
+                    );
+                assert!(
+                    apart > 0.005 || turned > 20f64.to_radians(),
+                    "seed {seed}: grasps {j} and {i} are {:.1} mm and {:.1}° apart",
+                    apart * 1e3,
+                    turned.to_degrees()
+                );
+            }
+        }
+        // Collision-free in the sim's own geometry, too: the top grasp goes in without touching.
+        let top = &result.grasps[0];
+        let outcome = lift_test(
+            &sim.scene,
+            &gripper,
+            &top.scene_from_tool,
+            top.width_m,
+            &LiftParams::default(),
+        )
+        .unwrap();
+        assert!(
+            !matches!(
+                outcome.failure,
+                Some(grasp_sim::LiftFailure::ApproachCollision { .. })
+            ),
+            "seed {seed}: {outcome:?}"
+        );
+    }
+    assert!(
+        tested >= 2,
+        "only {tested} scenes with the rod away from the walls"
+    );
 }

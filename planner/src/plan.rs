@@ -14,8 +14,8 @@
 //! otherwise free). A colliding fit is backed off along its approach up to 4 mm. Each run's
 //! regret is
 //!
-//! `regret = 1.0` (fit failed) `| 0.8` (collision) `| 0.6` (unreachable) `| 0.5·(1 − score)`
-//! (accepted, `score` below),
+//! `regret = 1.0` (fit failed) `| 0.8` (collision) `| 0.7` (a duplicate of a grasp already
+//! found) `| 0.6` (unreachable) `| 0.5·(1 − score)` (a new grasp, `score` below),
 //!
 //! and the next arm minimises the lower confidence bound
 //! `mean_regret_k − c·√(2·ln(n + 1) / n_k)` (`c` = 0.3, unvisited arms first): arms with low
@@ -26,8 +26,8 @@
 //! `fit = exp(−rms / 1 mm)` (point-to-plane RMS of the contact pairs), `coverage` = the smaller
 //! finger's contact coverage, `antipodality = (1 − n₁·n₂)/2` of the two patches' mean normals,
 //! `centring = exp(−(d / 12 mm)²)` with `d` the distance, across the approach axis, from the
-//! TCP to the centroid of the local part segment (points connected to the contacts, within
-//! 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance from the open gripper's
+//! TCP to the centroid of the local part segment (points connected to the contacts over a
+//! smooth surface, within 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance from the open gripper's
 //! bodies to the nearest point outside that segment. Near-identical grasps (TCPs within 5 mm
 //! and orientations within 20°, a parallel jaw's 180° roll counting as the same) are
 //! suppressed, keeping the better. The weights follow how well each part predicted the sim's
@@ -360,6 +360,7 @@ pub fn plan_streaming(
         ..PlanStats::default()
     };
     let batch = 2 * rayon::current_num_threads().max(1);
+    let approach_axis = gripper.approach_axis();
     let search_start = Instant::now();
 
     'search: loop {
@@ -387,7 +388,7 @@ pub fn plan_streaming(
             let anchor = if arms[k].pulls + virtual_pulls[k] == 0 {
                 medoids[k]
             } else {
-                members[k][rng.random_range(0..members[k].len())]
+                fresh_anchor(&members[k], points, &accepted, &approach_axis, &mut rng)
             };
             virtual_pulls[k] += 1;
             let axis = local_major_axis(surface, &on_bin, &points[anchor]);
@@ -429,14 +430,26 @@ pub fn plan_streaming(
                     stats.reach_rejections += 1;
                     0.6
                 }
-                Outcome::Accepted(g) => 0.5 * (1.0 - g.score),
+                Outcome::Accepted(g) => {
+                    if accepted.iter().any(|a| same_grasp(a, g)) {
+                        DUPLICATE_REGRET
+                    } else {
+                        0.5 * (1.0 - g.score)
+                    }
+                }
             };
             arms[k].pulls += 1;
             arms[k].regret_sum += regret;
             if let Outcome::Accepted(grasp) = outcome {
                 if let Some(i) = accepted.iter().position(|a| same_grasp(a, &grasp)) {
                     stats.duplicates += 1;
-                    if grasp.score > accepted[i].score {
+                    // Keep the better of the two, unless the better one would come too close
+                    // to another grasp kept (the set stays pairwise distinct).
+                    let clashes = accepted
+                        .iter()
+                        .enumerate()
+                        .any(|(j, a)| j != i && same_grasp(a, &grasp));
+                    if grasp.score > accepted[i].score && !clashes {
                         accepted[i] = *grasp;
                     }
                 } else {
@@ -588,6 +601,36 @@ fn choose_arm(arms: &[Arm], virtual_pulls: &[usize]) -> usize {
     best.0
 }
 
+/// A random member point of a cluster, preferring one that is not over a grasp already found:
+/// up to [`ANCHOR_TRIES`] draws, keeping the first more than the suppression distance from
+/// every accepted TCP across that grasp's approach axis (a start there would most likely
+/// converge onto the same grasp again).
+fn fresh_anchor(
+    members: &[usize],
+    points: &[nalgebra::Point3<f32>],
+    accepted: &[Grasp],
+    approach_axis: &Vector3,
+    rng: &mut ChaCha8Rng,
+) -> usize {
+    let mut pick = members[rng.random_range(0..members.len())];
+    for _ in 1..ANCHOR_TRIES {
+        let p = points[pick].cast::<Real>();
+        let covered = accepted.iter().any(|g| {
+            let a = g.scene_from_tool.rotation * approach_axis;
+            let d = p - Point3::from(g.scene_from_tool.translation.vector);
+            (d - a * d.dot(&a)).norm() < SAME_GRASP_DISTANCE_M
+        });
+        if !covered {
+            break;
+        }
+        pick = members[rng.random_range(0..members.len())];
+    }
+    pick
+}
+
+/// Draws of [`fresh_anchor`] before it settles for a point over a known grasp.
+const ANCHOR_TRIES: usize = 4;
+
 /// An ISF start at `anchor`: the approach tilted at random within half the cone; the jaw
 /// across the local part (perpendicular to the main axis of the points within 15 mm, with
 /// ±10° of jitter) on three starts in four, at a random roll otherwise; the TCP half the
@@ -675,17 +718,20 @@ fn any_perpendicular(v: &Vector3) -> Vector3 {
 
 /// Two grasps are the same when their TCPs are within 5 mm and their orientations within
 /// 20°, a parallel jaw's half-turn about the approach axis included.
+/// TCPs closer than this (and orientations within [`SAME_GRASP_ANGLE_RAD`]) are one grasp.
+const SAME_GRASP_DISTANCE_M: Real = 0.005;
+/// See [`SAME_GRASP_DISTANCE_M`].
+const SAME_GRASP_ANGLE_RAD: Real = 20.0 * std::f64::consts::PI / 180.0;
+
 fn same_grasp(a: &Grasp, b: &Grasp) -> bool {
-    const DISTANCE_M: Real = 0.005;
-    const ANGLE_RAD: Real = 20.0 * std::f64::consts::PI / 180.0;
     if (a.scene_from_tool.translation.vector - b.scene_from_tool.translation.vector).norm()
-        > DISTANCE_M
+        > SAME_GRASP_DISTANCE_M
     {
         return false;
     }
     let (ra, rb) = (a.scene_from_tool.rotation, b.scene_from_tool.rotation);
     let flipped = rb * Rotation::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
-    ra.angle_to(&rb) < ANGLE_RAD || ra.angle_to(&flipped) < ANGLE_RAD
+    ra.angle_to(&rb) < SAME_GRASP_ANGLE_RAD || ra.angle_to(&flipped) < SAME_GRASP_ANGLE_RAD
 }
 
 enum Outcome {
@@ -719,13 +765,16 @@ pub const PLAN_MAX_ISF_ITERATIONS: usize = 60;
 
 /// Quality gates of a fit before it is checked further.
 const MAX_RMS_M: Real = 0.0015;
+/// Regret of an accepted fit that duplicates a grasp already found: it adds nothing, so an arm
+/// that keeps finding the same grasp yields to the others.
+const DUPLICATE_REGRET: Real = 0.7;
 const MIN_COVERAGE: Real = 0.05;
 /// How far each finger opens beyond contact for the approach, metres.
 const OPEN_MARGIN_M: Real = 0.005;
 /// Cloud points tolerated inside a body (sensor noise at the contacts).
 const MAX_POINTS_IN_COLLISION: usize = 3;
 /// Weight of the default approach prior, metres per unit of axis error.
-const APPROACH_PRIOR_WEIGHT_M: Real = 0.005;
+const APPROACH_PRIOR_WEIGHT_M: Real = 0.02;
 /// Clearance kept from the declared bin, metres.
 const BIN_MARGIN_M: Real = 0.001;
 /// Back-off along the approach for a colliding fit: step and number of steps.
@@ -881,12 +930,18 @@ struct Segment {
     centroid: Option<Point3>,
 }
 
-/// The local part: cloud points connected (3 mm steps) to the contact points, within 50 mm of
-/// the TCP, without the declared bin's surfaces.
+/// The local part: cloud points connected to the points between the fingers by 3 mm steps
+/// over a smooth surface (normals within 35° from one point to the next, which parts two
+/// touching parts at the crease between them), within 50 mm of the TCP, without the declared
+/// bin's surfaces.
 fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> Segment {
     const STEP_M: f32 = 0.003;
     const RADIUS_M: f32 = 0.05;
+    const SEED_MARGIN_M: f32 = 0.001;
+    let min_cos = 35f32.to_radians().cos();
     let points = surface.cloud().points();
+    let normals = surface.cloud().normals();
+    let smooth = |i: usize, j: usize| normals.is_none_or(|n| n[i].dot(&n[j]) >= min_cos);
     let index = surface.index();
     let tcp = fit.scene_from_tool.translation.vector.cast::<f32>();
     // Bin points start out marked: never part of a segment, and never a neighbour either
@@ -894,7 +949,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> S
     let mut members = on_bin.to_vec();
     let mut queue: Vec<usize> = index.within(
         &nalgebra::Point3::from(tcp),
-        0.5 * fit.contact_width_m as f32 + STEP_M,
+        0.5 * fit.contact_width_m as f32 + SEED_MARGIN_M,
     );
     queue.retain(|&i| !on_bin[i]);
     for &i in &queue {
@@ -905,7 +960,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> S
         sum += points[i].coords.cast::<f64>();
         count += 1;
         for j in index.within(&points[i], STEP_M) {
-            if !members[j] && (points[j].coords - tcp).norm() <= RADIUS_M {
+            if !members[j] && (points[j].coords - tcp).norm() <= RADIUS_M && smooth(i, j) {
                 members[j] = true;
                 queue.push(j);
             }

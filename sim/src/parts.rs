@@ -95,7 +95,7 @@ struct Template {
     build: fn(&mut Dims<'_, rand_chacha::ChaCha8Rng>) -> Pieces,
 }
 
-/// The library's templates: 28 parts in 12 categories. Pins, tubes, bushings, links and nuts
+/// The library's templates: 29 parts in 12 categories. Pins, tubes, bushings, links and nuts
 /// include sizes the default curved-groove gripper (8–12 mm radius, 10–30 mm width) can hold.
 const TEMPLATES: &[Template] = &[
     Template {
@@ -115,6 +115,12 @@ const TEMPLATES: &[Template] = &[
         category: "pin",
         density: STEEL,
         build: |d| round_bar(d, 0.012, 0.055),
+    },
+    Template {
+        name: "rod_d20",
+        category: "pin",
+        density: STEEL,
+        build: |d| round_bar(d, 0.010, 0.100),
     },
     Template {
         name: "dowel_d10",
