@@ -102,7 +102,7 @@ fn same_seed_same_grasps_on_a_sim_scene() {
 
 #[test]
 fn a_single_rod_in_the_bin_yields_ten_distinct_reachable_grasps() {
-    // A 60 mm pin lying on the floor holds 5–13 grasps 5 mm / 20° apart for this gripper (a
+    // A 60 mm pin lying on the floor holds 2–13 grasps 5 mm / 20° apart for this gripper (a
     // 16 mm pad, fingertips that reach 7.7 mm below the groove centre, only the upper half of
     // the part in view); a 100 mm rod away from the walls holds more than ten.
     let gripper = catalogue::builtin("default").unwrap();
