@@ -1,6 +1,6 @@
 //! The `serve` benchmark: end-to-end `PlanGrasps` latency over gRPC on loopback (client
 //! encode → server decode, normals check, KD-tree, plan → reply decode) on simulated
-//! `heavy` scenes, and, in the same run, the floor: decoding the request bytes into a cloud
+//! `heavy` scenes of the default gripper's part, and, in the same run, the floor: decoding the request bytes into a cloud
 //! and building its KD-tree, with no planning and no network.
 
 use std::time::{Duration, Instant};
@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use grasp_client::{ClientConfig, GraspClient};
 use grasp_planner::ObjectSurface;
 use grasp_proto::{convert, v1};
-use grasp_sim::{Preset, SceneConfig, generate_scene};
+use grasp_bench::planning::{DEFAULT_PARTS, scene_config};
+use grasp_sim::{Preset, generate_scene};
 use prost::Message;
 use serde::Serialize;
 
@@ -67,7 +68,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let mut requests = Vec::new();
     let mut points = Vec::new();
     for seed in 1..=args.scenes {
-        let sim = generate_scene(&SceneConfig::new(Preset::Heavy, seed))?;
+        let parts: Vec<String> = DEFAULT_PARTS.iter().map(|s| (*s).to_owned()).collect();
+        let sim = generate_scene(&scene_config(Preset::Heavy, seed, &parts))?;
         let bin = sim.scene.bin;
         points.push(sim.cloud.len() as f64);
         let v = |a: [f64; 3]| {
