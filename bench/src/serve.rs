@@ -5,10 +5,10 @@
 
 use std::time::{Duration, Instant};
 
+use grasp_bench::planning::{DEFAULT_PARTS, scene_config};
 use grasp_client::{ClientConfig, GraspClient};
 use grasp_planner::ObjectSurface;
 use grasp_proto::{convert, v1};
-use grasp_bench::planning::{DEFAULT_PARTS, scene_config};
 use grasp_sim::{Preset, generate_scene};
 use prost::Message;
 use serde::Serialize;

@@ -9,8 +9,8 @@ use grasp_planner::collision::{GripperGeometry, Hit, Obstacles, Pick};
 use grasp_planner::math::{Pose, Real, Vector3};
 use grasp_planner::reach::RobotModel;
 use grasp_planner::{
-    Aabb, ApproachConstraint, BinSpec, Mode, ObjectSurface, PlanError, PlanRequest, PlanStop,
-    PointCloud, catalogue, plan, synthetic,
+    Aabb, ApproachConstraint, BinSpec, Grasp, Mode, ObjectSurface, PlanError, PlanRequest,
+    PlanStop, PointCloud, catalogue, plan, synthetic,
 };
 
 /// A bin 30 × 20 cm inside, 10 cm deep, floor at z = 0.
@@ -88,6 +88,37 @@ fn single_pin_yields_ten_distinct_grasps() {
         assert!(approach.dot(&-Vector3::z()) >= 45f64.to_radians().cos() - 1e-9);
         if i > 0 {
             assert!(grasp.score <= result.grasps[i - 1].score, "not ranked");
+        }
+    }
+}
+
+/// Whether two grasps are more than 5 mm or 20° apart (a parallel jaw's 180° roll being the
+/// same grasp), the planner's documented suppression rule.
+fn distinct(a: &Grasp, b: &Grasp) -> bool {
+    let flip = nalgebra::UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
+    let (ra, rb) = (a.scene_from_tool.rotation, b.scene_from_tool.rotation);
+    let apart =
+        (a.scene_from_tool.translation.vector - b.scene_from_tool.translation.vector).norm();
+    apart > 0.005 || ra.angle_to(&rb).min(ra.angle_to(&(rb * flip))) > 20f64.to_radians()
+}
+
+#[test]
+fn returned_grasps_are_pairwise_distinct() {
+    // Many more runs than distinct grasps on two pins: most runs converge onto grasps already
+    // found, and a better duplicate must not drift the set into near-identical pairs.
+    let surface = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.06, 0.02, 0.06)]);
+    let g = catalogue::builtin("default").unwrap();
+    let r = PlanRequest {
+        max_isf_runs: 300,
+        max_grasps: 100,
+        ..request()
+    };
+    let result = plan(&surface, &g, &r).unwrap();
+    assert!(result.grasps.len() >= 10, "{:?}", result.stats);
+    assert!(result.stats.duplicates > 0, "no duplicates to suppress");
+    for (i, a) in result.grasps.iter().enumerate() {
+        for b in &result.grasps[..i] {
+            assert!(distinct(a, b), "near-identical grasps {a:?} and {b:?}");
         }
     }
 }
