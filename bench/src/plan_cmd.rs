@@ -1,7 +1,7 @@
 //! The `plan` benchmark: the planning pipeline on simulated `single`, `light` and `heavy`
 //! scenes over several seeds, with physics lift tests of the rank-1 and a random grasp.
 
-use grasp_bench::planning::{DEFAULT_PARTS, ScenarioReport, preset_name, run_scenario};
+use grasp_bench::planning::{DEFAULT_PARTS, Lifts, ScenarioReport, preset_name, run_scenario};
 use grasp_planner::catalogue;
 use grasp_sim::Preset;
 use serde::Serialize;
@@ -19,8 +19,12 @@ pub struct Args {
     #[arg(long, default_value_t = 10)]
     n: usize,
     /// Skip the physics lift tests.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "lift_all")]
     no_lift: bool,
+    /// Lift-test every returned grasp, not only the rank-1 and a random one (about ten times
+    /// the lift time): adds the mean lift success over all returned grasps.
+    #[arg(long)]
+    lift_all: bool,
     /// Print each scenario as well as the summaries.
     #[arg(long)]
     scenarios: bool,
@@ -44,6 +48,9 @@ struct Summary {
     mean_reach_rejections: f64,
     lift_success_top1: Option<f64>,
     lift_success_random: Option<f64>,
+    /// Mean over scenes of the fraction of returned grasps that lift (with `--lift-all`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    lift_success_all: Option<f64>,
     median_scene_ms: f64,
 }
 
@@ -76,20 +83,20 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             grasp_sim::parts::template_names().join(", ")
         );
     }
+    let lifts = if args.no_lift {
+        Lifts::None
+    } else if args.lift_all {
+        Lifts::Every
+    } else {
+        Lifts::TopAndRandom
+    };
     let mut presets = Vec::new();
     let mut all = Vec::new();
     for preset in [Preset::Single, Preset::Light, Preset::Heavy] {
         let mut rows = Vec::new();
         for seed in 1..=args.seeds {
             eprintln!("plan: {} seed {seed}/{}", preset_name(preset), args.seeds);
-            rows.push(run_scenario(
-                preset,
-                seed,
-                &parts,
-                &gripper,
-                args.n,
-                !args.no_lift,
-            )?);
+            rows.push(run_scenario(preset, seed, &parts, &gripper, args.n, lifts)?);
         }
         presets.push(summarise(preset, &rows));
         all.extend(rows);
@@ -111,7 +118,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6} {:>7} {:>7}",
+            "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6} {:>7} {:>7} {:>7}",
             "preset",
             "scenes",
             "first_ms",
@@ -122,12 +129,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             "coll",
             "reach",
             "lift_1",
-            "lift_rn"
+            "lift_rn",
+            "lift_al"
         );
         let opt = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
         for s in &report.presets {
             println!(
-                "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7.1} {:>8.0} {:>6.1} {:>6.1} {:>7} {:>7}",
+                "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7.1} {:>8.0} {:>6.1} {:>6.1} {:>7} {:>7} {:>7}",
                 s.preset,
                 s.scenes,
                 opt(s.median_time_to_first_ms),
@@ -139,6 +147,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                 s.mean_reach_rejections,
                 opt(s.lift_success_top1.map(|v| v * 100.0)),
                 opt(s.lift_success_random.map(|v| v * 100.0)),
+                opt(s.lift_success_all.map(|v| v * 100.0)),
             );
         }
     }
@@ -168,6 +177,17 @@ fn summarise(preset: Preset, rows: &[ScenarioReport]) -> Summary {
         mean_reach_rejections: rows.iter().map(|r| r.reach_rejections as f64).sum::<f64>() / n,
         lift_success_top1: fraction(|r| r.lift_top1),
         lift_success_random: fraction(|r| r.lift_random),
+        lift_success_all: {
+            let per_scene: Vec<f64> = rows
+                .iter()
+                .filter(|r| !r.lift_by_rank.is_empty())
+                .map(|r| {
+                    r.lift_by_rank.iter().filter(|&&b| b).count() as f64
+                        / r.lift_by_rank.len() as f64
+                })
+                .collect();
+            (!per_scene.is_empty()).then(|| per_scene.iter().sum::<f64>() / per_scene.len() as f64)
+        },
         median_scene_ms: median(rows.iter().map(|r| r.scene_ms).collect()).unwrap_or(0.0),
     }
 }

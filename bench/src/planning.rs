@@ -53,6 +53,9 @@ pub struct ScenarioReport {
     pub lift_top1_failure: Option<String>,
     /// Lift test of a uniformly drawn returned grasp.
     pub lift_random: Option<bool>,
+    /// Lift test of every returned grasp, best-ranked first (with [`Lifts::Every`] only).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub lift_by_rank: Vec<bool>,
 }
 
 /// The planning request for a sim scene: the scene's bin declared, defaults otherwise.
@@ -82,15 +85,26 @@ pub fn scene_config(preset: Preset, seed: u64, parts: &[String]) -> SceneConfig 
     config
 }
 
+/// Which returned grasps a scenario lift-tests in the sim's physics.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Lifts {
+    /// None.
+    None,
+    /// The rank-1 grasp and one drawn at random.
+    TopAndRandom,
+    /// Every returned grasp (the random one is then drawn among them).
+    Every,
+}
+
 /// Generates the scene `preset`/`seed` from `parts` (see [`scene_config`]), plans `n` grasps,
-/// and (with `lift`) lift-tests the rank-1 grasp and a random returned one.
+/// and lift-tests the grasps `lifts` names.
 pub fn run_scenario(
     preset: Preset,
     seed: u64,
     parts: &[String],
     gripper: &Gripper,
     n: usize,
-    lift: bool,
+    lifts: Lifts,
 ) -> anyhow::Result<ScenarioReport> {
     let t = Instant::now();
     let sim = generate_scene(&scene_config(preset, seed, parts))?;
@@ -110,30 +124,28 @@ pub fn run_scenario(
     };
     let s = &result.stats;
     let (mut lift_top1, mut lift_top1_failure, mut lift_random) = (None, None, None);
-    if lift && !result.grasps.is_empty() {
+    let mut lift_by_rank = Vec::new();
+    if lifts != Lifts::None && !result.grasps.is_empty() {
         let params = LiftParams::default();
-        let top = &result.grasps[0];
-        let outcome = lift_test(
-            &sim.scene,
-            gripper,
-            &top.scene_from_tool,
-            top.width_m,
-            &params,
-        )?;
+        let test = |g: &grasp_planner::Grasp| {
+            lift_test(&sim.scene, gripper, &g.scene_from_tool, g.width_m, &params)
+        };
+        let outcome = test(&result.grasps[0])?;
         lift_top1 = Some(outcome.success);
         lift_top1_failure = outcome.failure.map(|f| f.to_string());
+        if lifts == Lifts::Every {
+            lift_by_rank.push(outcome.success);
+            for g in &result.grasps[1..] {
+                lift_by_rank.push(test(g)?.success);
+            }
+        }
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xA11CE);
-        let pick = &result.grasps[rng.random_range(0..result.grasps.len())];
-        lift_random = Some(
-            lift_test(
-                &sim.scene,
-                gripper,
-                &pick.scene_from_tool,
-                pick.width_m,
-                &params,
-            )?
-            .success,
-        );
+        let k = rng.random_range(0..result.grasps.len());
+        // The physics is deterministic: a grasp already tested needs no second run.
+        lift_random = Some(match lift_by_rank.get(k) {
+            Some(&ok) => ok,
+            None => test(&result.grasps[k])?.success,
+        });
     }
     Ok(ScenarioReport {
         preset: preset_name(preset).to_owned(),
@@ -155,6 +167,7 @@ pub fn run_scenario(
         lift_top1,
         lift_top1_failure,
         lift_random,
+        lift_by_rank,
     })
 }
 
