@@ -240,9 +240,14 @@ struct Hit {
     label: u32,
 }
 
-/// Scans the scene with one camera; `seed` drives the noise and dropout.
-#[must_use]
-pub fn scan(camera: &StereoCamera, scene: &SceneMesh, seed: u64) -> Scan {
+/// Scans the scene with one camera; `seed` drives the noise and dropout. A ray that yields a
+/// non-finite point is dropped, as a sensor drops a pixel it cannot measure; an error is a
+/// cloud the planner's types refuse.
+pub fn scan(
+    camera: &StereoCamera,
+    scene: &SceneMesh,
+    seed: u64,
+) -> Result<Scan, grasp_planner::CloudError> {
     let base_from_camera: nalgebra::Isometry3<f32> = camera.pose().cast();
     let origin = P3::from(base_from_camera.translation.vector);
     let partner = base_from_camera * P3::new(camera.baseline_m as f32, 0.0, 0.0);
@@ -332,13 +337,17 @@ pub fn scan(camera: &StereoCamera, scene: &SceneMesh, seed: u64) -> Scan {
             out
         })
         .collect();
-    let (points, labels): (Vec<P3<f32>>, Vec<u32>) = rows.into_iter().flatten().unzip();
-    let mut cloud = PointCloud::new(points).unwrap_or_default();
+    let (points, labels): (Vec<P3<f32>>, Vec<u32>) = rows
+        .into_iter()
+        .flatten()
+        .filter(|(p, _)| p.iter().all(|c| c.is_finite()))
+        .unzip();
+    let mut cloud = PointCloud::new(points)?;
     if !cloud.is_empty() {
         // Ten neighbours: enough for a stable plane on 1 mm pixel spacing, small enough for edges.
-        let _ = cloud.estimate_normals(10, origin);
+        cloud.estimate_normals(10, origin)?;
     }
-    Scan { cloud, labels }
+    Ok(Scan { cloud, labels })
 }
 
 fn neighbours(col: usize, row: usize, w: usize, h: usize) -> impl Iterator<Item = usize> {

@@ -109,7 +109,7 @@ pub fn generate_scene_with_progress(
         parts,
         cameras: config.cameras.to_vec(),
     };
-    let (scans, cloud) = scan_scene(&scene, progress);
+    let (scans, cloud) = scan_scene(&scene, progress)?;
     Ok(SimScene {
         scene,
         scans,
@@ -118,9 +118,12 @@ pub fn generate_scene_with_progress(
 }
 
 /// Scans a scene with its cameras and merges the clouds.
-pub fn scan_scene(scene: &Scene, progress: &mut dyn FnMut(&str)) -> (Vec<Scan>, PointCloud) {
+pub fn scan_scene(
+    scene: &Scene,
+    progress: &mut dyn FnMut(&str),
+) -> Result<(Vec<Scan>, PointCloud), grasp_planner::CloudError> {
     let Some(mesh) = SceneMesh::new(&scene.bin, &scene.parts) else {
-        return (Vec::new(), PointCloud::default());
+        return Ok((Vec::new(), PointCloud::default()));
     };
     let mut scans = Vec::with_capacity(scene.cameras.len());
     let mut cloud = PointCloud::default();
@@ -130,7 +133,7 @@ pub fn scan_scene(scene: &Scene, progress: &mut dyn FnMut(&str)) -> (Vec<Scan>, 
             camera,
             &mesh,
             scene.seed.wrapping_add(0x5EED_0000 + k as u64),
-        );
+        )?;
         if k == 0 {
             cloud = s.cloud.clone();
         } else {
@@ -138,5 +141,5 @@ pub fn scan_scene(scene: &Scene, progress: &mut dyn FnMut(&str)) -> (Vec<Scan>, 
         }
         scans.push(s);
     }
-    (scans, cloud)
+    Ok((scans, cloud))
 }

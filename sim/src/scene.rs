@@ -150,6 +150,9 @@ pub enum SceneError {
     /// A part could not be made.
     #[error(transparent)]
     Part(#[from] PartError),
+    /// A camera's scan made a cloud the planner's types refuse.
+    #[error("scan: {0}")]
+    Cloud(#[from] grasp_planner::CloudError),
     /// The pool of parts to draw from is empty.
     #[error("no parts to draw from: the part list is empty")]
     NoParts,
