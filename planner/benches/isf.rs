@@ -1,4 +1,5 @@
 //! Criterion benches of the ISF kernels: KD-tree build and query, one ISF run.
+#![allow(missing_docs)] // criterion's macros generate undocumented functions.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use grasp_planner::kdtree::PointIndex;
