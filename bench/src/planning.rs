@@ -4,8 +4,10 @@
 
 use std::time::Instant;
 
+use grasp_planner::math::Pose;
 use grasp_planner::{
-    Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult, PlanStats, PlanStop, plan,
+    Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult, PlanStats, PlanStop, RobotModel,
+    plan,
 };
 use grasp_sim::{LiftParams, Preset, SceneConfig, generate_scene, lift_test};
 use rand::{Rng, SeedableRng};
@@ -58,13 +60,26 @@ pub struct ScenarioReport {
     pub lift_by_rank: Vec<bool>,
 }
 
-/// The planning request for a sim scene: the scene's bin declared, defaults otherwise.
+/// Flange to TCP of the cell's gripper, metres (an SMC LEHF20-class jaw and its fingers).
+pub const TOOL_LENGTH_M: f64 = 0.16;
+
+/// The cell's robot: a FANUC LR Mate 200iD/7L whose base frame is the sim's frame (the bin
+/// 0.3–0.7 m in front of it, its floor at the base's height), the TCP [`TOOL_LENGTH_M`] out
+/// from the flange.
+#[must_use]
+pub fn cell_robot() -> RobotModel {
+    RobotModel::lr_mate_200id_7l(Pose::identity(), TOOL_LENGTH_M)
+}
+
+/// The planning request for a sim scene: the scene's bin declared, the cell's robot must
+/// reach the grasp and pre-grasp, defaults otherwise.
 #[must_use]
 pub fn request_for(bin: &grasp_sim::Bin, n: usize, seed: u64) -> PlanRequest {
     PlanRequest {
         max_grasps: n,
         seed,
         bin: Some(bin.spec()),
+        robot: Some(cell_robot()),
         ..PlanRequest::default()
     }
 }

@@ -106,8 +106,7 @@ fn a_single_rod_in_the_bin_yields_ten_distinct_reachable_grasps() {
     // 16 mm pad, fingertips that reach 7.7 mm below the groove centre, only the upper half of
     // the part in view); a 100 mm rod away from the walls holds more than ten.
     let gripper = catalogue::builtin("default").unwrap();
-    let robot =
-        grasp_planner::RobotModel::lr_mate_200id_7l(grasp_planner::math::Pose::identity(), 0.16);
+    let robot = grasp_bench::planning::cell_robot();
     let last_seed = if std::env::var_os("GRASP_SIM_LONG").is_some() {
         12
     } else {
@@ -115,27 +114,17 @@ fn a_single_rod_in_the_bin_yields_ten_distinct_reachable_grasps() {
     };
     let mut tested = 0;
     for seed in 1..=last_seed {
-        let mut config = SceneConfig::new(Preset::Single, seed);
-        config.templates = vec!["rod_d20".into()];
-        let sim = generate_scene(&config).unwrap();
-        let part = &sim.scene.parts[0];
-        let bin = &sim.scene.bin;
-        let to_wall = (0..2)
-            .map(|i| {
-                (part.position_m[i] - bin.inner_min_m[i])
-                    .min(bin.inner_max_m[i] - part.position_m[i])
-            })
-            .fold(f64::INFINITY, f64::min);
-        if to_wall < 0.060 {
+        let sim = single_part_scene("rod_d20", seed);
+        if part_to_wall_m(&sim) < AWAY_FROM_WALL_M {
             continue;
         }
         tested += 1;
+        let part = &sim.scene.parts[0];
         let half_length = part.part.dimensions_m["length_m"] / 2.0;
         let surface = ObjectSurface::new(sim.cloud.clone()).unwrap();
         // Twice the default run budget: on a lone part most runs converge onto grasps already
         // found, and ten distinct ones take 300–600 runs.
         let request = grasp_planner::PlanRequest {
-            robot: Some(robot.clone()),
             max_isf_runs: 600,
             ..request_for(&sim.scene.bin, 10, seed)
         };
