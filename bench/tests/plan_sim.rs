@@ -90,12 +90,14 @@ fn same_seed_same_grasps_on_a_sim_scene() {
     let gripper = catalogue::builtin("default").unwrap();
     let sim = generate_scene(&SceneConfig::new(Preset::Light, 4)).unwrap();
     let surface = ObjectSurface::new(sim.cloud.clone()).unwrap();
+    // More grasps wanted than 60 runs find, so the run budget is what ends the search.
     let request = grasp_planner::PlanRequest {
         max_isf_runs: 60,
-        ..request_for(&sim.scene.bin, 10, 4)
+        ..request_for(&sim.scene.bin, 100, 4)
     };
     let a = plan(&surface, &gripper, &request).unwrap();
     let b = plan(&surface, &gripper, &request).unwrap();
+    assert!(!a.grasps.is_empty(), "{:?}", a.stats);
     assert_eq!(a.grasps, b.grasps);
     assert_eq!(a.stats.isf_runs, 60);
 }

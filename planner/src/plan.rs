@@ -104,9 +104,11 @@ pub struct PlanRequest {
     pub clusters: usize,
     /// Distance of the pre-grasp pose back along the approach axis, metres.
     pub pregrasp_offset_m: Real,
-    /// ISF settings. The default is the paper's but for the iteration cap `I0`, 60 instead of
-    /// 200: in a bin most runs start off any graspable surface, and those that have not
-    /// converged by then rarely become grasps, while the cap bounds what each failing run costs.
+    /// ISF settings. The default is the paper's but for the iteration cap `I0`, 20 instead of
+    /// 200 (so 20, 10, 5 and 2 iterations on the four levels): in a bin most runs start off any
+    /// graspable surface, and those that have not converged by then rarely become grasps, while
+    /// the cap bounds what each run costs. On the sim's pin bins, `I0` = 60, 30 and 20 gave the
+    /// same grasp counts and lift success, with ISF time falling by 28 % and 42 % (BENCHMARK.md).
     pub isf: IsfParams,
 }
 
@@ -761,7 +763,7 @@ struct Context<'a> {
 }
 
 /// The planner's default ISF iteration cap `I0` (see `PlanRequest::isf`).
-pub const PLAN_MAX_ISF_ITERATIONS: usize = 60;
+pub const PLAN_MAX_ISF_ITERATIONS: usize = 20;
 
 /// Quality gates of a fit before it is checked further.
 const MAX_RMS_M: Real = 0.0015;
