@@ -7,11 +7,12 @@
 //!
 //! **Guided sampling.** The region of interest is split into `K` clusters by k-means; each
 //! cluster is an arm of a bandit. A run at arm `k` starts ISF at the cluster's medoid (first
-//! pull) or at a random member point (later pulls), with the TCP half the reference width
+//! pull) or at a random member point (later pulls; up to four draws for one not over a grasp
+//! already found), with the TCP half the reference width
 //! below that surface point along the approach, the approach tilted at random within half the
 //! allowed cone, and the jaw across the local part (see `start_pose`). ISF runs with a prior
-//! pulling the approach toward the preferred direction (a pin's roll about its own axis is
-//! otherwise free). A colliding fit is backed off along its approach up to 4 mm. Each run's
+//! pulling the approach toward the preferred direction (weight 0.02 m: a pin's roll about its
+//! own axis is otherwise free, and with only its top in view a fit rolls toward it). A colliding fit is backed off along its approach up to 4 mm. Each run's
 //! regret is
 //!
 //! `regret = 1.0` (fit failed) `| 0.8` (collision) `| 0.7` (a duplicate of a grasp already
@@ -27,8 +28,8 @@
 //! finger's contact coverage, `antipodality = (1 − n₁·n₂)/2` of the two patches' mean normals,
 //! `centring = exp(−(d / 12 mm)²)` with `d` the distance, across the approach axis, from the
 //! TCP to the centroid of the local part segment (points connected to the contacts over a
-//! smooth surface, within 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance from the open gripper's
-//! bodies to the nearest point outside that segment. Near-identical grasps (TCPs within 5 mm
+//! smooth surface, within 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance
+//! from the open gripper's bodies to the nearest point outside that segment. Near-identical grasps (TCPs within 5 mm
 //! and orientations within 20°, a parallel jaw's 180° roll counting as the same) are
 //! suppressed, keeping the better. The weights follow how well each part predicted the sim's
 //! lift outcomes (centring and coverage most, antipodality least).
@@ -718,13 +719,13 @@ fn any_perpendicular(v: &Vector3) -> Vector3 {
     v.cross(&other).normalize()
 }
 
-/// Two grasps are the same when their TCPs are within 5 mm and their orientations within
-/// 20°, a parallel jaw's half-turn about the approach axis included.
 /// TCPs closer than this (and orientations within [`SAME_GRASP_ANGLE_RAD`]) are one grasp.
 const SAME_GRASP_DISTANCE_M: Real = 0.005;
 /// See [`SAME_GRASP_DISTANCE_M`].
 const SAME_GRASP_ANGLE_RAD: Real = 20.0 * std::f64::consts::PI / 180.0;
 
+/// Two grasps are the same when their TCPs are within 5 mm and their orientations within
+/// 20°, a parallel jaw's half-turn about the approach axis included.
 fn same_grasp(a: &Grasp, b: &Grasp) -> bool {
     if (a.scene_from_tool.translation.vector - b.scene_from_tool.translation.vector).norm()
         > SAME_GRASP_DISTANCE_M
