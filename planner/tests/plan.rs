@@ -237,6 +237,17 @@ fn fingers_through_a_bin_wall_are_rejected() {
         }),
         "a grasp through the wall was kept"
     );
+    // Control: with no bin declared, the same pin is grasped across, so the check above is
+    // what removed those grasps.
+    let open = plan(&against_wall, &g, &PlanRequest { bin: None, ..r }).unwrap();
+    assert!(
+        open.grasps.iter().any(|gr| {
+            let jaw = gr.scene_from_tool.rotation * Vector3::x();
+            jaw.x.abs() > 0.9
+        }),
+        "no grasp across the pin without the wall: {:?}",
+        open.stats
+    );
 }
 
 #[test]
