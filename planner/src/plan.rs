@@ -12,8 +12,8 @@
 //! below that surface point along the approach, the approach tilted at random within half the
 //! allowed cone, and the jaw across the local part (see `start_pose`). ISF runs with a prior
 //! pulling the approach toward the preferred direction (weight 0.02 m: a pin's roll about its
-//! own axis is otherwise free, and with only its top in view a fit rolls toward it). A colliding fit is backed off along its approach up to 4 mm. Each run's
-//! regret is
+//! own axis is otherwise free, and with only its top in view a fit rolls toward it). A
+//! colliding fit is backed off along its approach up to 4 mm. Each run's regret is
 //!
 //! `regret = 1.0` (fit failed) `| 0.8` (collision) `| 0.7` (a duplicate of a grasp already
 //! found) `| 0.6` (unreachable) `| 0.5·(1 − score)` (a new grasp, `score` below),
@@ -29,9 +29,10 @@
 //! `centring = exp(−(d / 12 mm)²)` with `d` the distance, across the approach axis, from the
 //! TCP to the centroid of the local part segment (points connected to the contacts over a
 //! smooth surface, within 50 mm), and `clearance = min(1, c / 10 mm)` with `c` the distance
-//! from the open gripper's bodies to the nearest point outside that segment. Near-identical grasps (TCPs within 5 mm
-//! and orientations within 20°, a parallel jaw's 180° roll counting as the same) are
-//! suppressed, keeping the better. The weights follow how well each part predicted the sim's
+//! from the open gripper's bodies to the nearest point outside that segment. Near-identical
+//! grasps (TCPs within 5 mm and orientations within 20°, a parallel jaw's 180° roll counting as
+//! the same) are suppressed, keeping the better unless that would bring it within 5 mm / 20° of
+//! another kept grasp. The weights follow how well each part predicted the sim's
 //! lift outcomes (centring and coverage most, antipodality least).
 
 use std::time::Instant;
@@ -419,6 +420,10 @@ pub fn plan_streaming(
             stats.isf_iterations += iterations;
             stats.isf_s += isf_s;
             stats.checks_s += checks_s;
+            let duplicate_of = match &outcome {
+                Outcome::Accepted(g) => accepted.iter().position(|a| same_grasp(a, g)),
+                _ => None,
+            };
             let regret = match &outcome {
                 Outcome::FitFailed => {
                     stats.fit_failures += 1;
@@ -433,18 +438,13 @@ pub fn plan_streaming(
                     stats.reach_rejections += 1;
                     0.6
                 }
-                Outcome::Accepted(g) => {
-                    if accepted.iter().any(|a| same_grasp(a, g)) {
-                        DUPLICATE_REGRET
-                    } else {
-                        0.5 * (1.0 - g.score)
-                    }
-                }
+                Outcome::Accepted(_) if duplicate_of.is_some() => DUPLICATE_REGRET,
+                Outcome::Accepted(g) => 0.5 * (1.0 - g.score),
             };
             arms[k].pulls += 1;
             arms[k].regret_sum += regret;
             if let Outcome::Accepted(grasp) = outcome {
-                if let Some(i) = accepted.iter().position(|a| same_grasp(a, &grasp)) {
+                if let Some(i) = duplicate_of {
                     stats.duplicates += 1;
                     // Keep the better of the two, unless the better one would come too close
                     // to another grasp kept (the set stays pairwise distinct).
