@@ -1,7 +1,7 @@
 //! The `plan` benchmark: the planning pipeline on simulated `single`, `light` and `heavy`
 //! scenes over several seeds, with physics lift tests of the rank-1 and a random grasp.
 
-use grasp_bench::planning::{DEFAULT_PARTS, Lifts, ScenarioReport, preset_name, run_scenario};
+use grasp_bench::planning::{Lifts, ScenarioReport, default_parts, preset_name, run_scenario};
 use grasp_planner::catalogue;
 use grasp_sim::Preset;
 use serde::Serialize;
@@ -30,7 +30,7 @@ pub struct Args {
     scenarios: bool,
     /// Library parts the bins are filled from, comma-separated, or `all` for the whole
     /// library. The default is the part the default gripper is shaped for.
-    #[arg(long, value_delimiter = ',', default_values_t = DEFAULT_PARTS.iter().map(|s| (*s).to_owned()))]
+    #[arg(long, value_delimiter = ',', default_values_t = default_parts())]
     parts: Vec<String>,
 }
 

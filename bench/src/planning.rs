@@ -89,6 +89,12 @@ pub fn request_for(bin: &grasp_sim::Bin, n: usize, seed: u64) -> PlanRequest {
 /// to its part.
 pub const DEFAULT_PARTS: &[&str] = &["pin_d20"];
 
+/// [`DEFAULT_PARTS`] as the owned names [`scene_config`] takes.
+#[must_use]
+pub fn default_parts() -> Vec<String> {
+    DEFAULT_PARTS.iter().map(|s| (*s).to_owned()).collect()
+}
+
 /// The scene configuration for `preset`/`seed` with parts drawn from `parts` (library template
 /// names; empty = the whole library).
 #[must_use]

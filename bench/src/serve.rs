@@ -5,7 +5,7 @@
 
 use std::time::{Duration, Instant};
 
-use grasp_bench::planning::{DEFAULT_PARTS, scene_config};
+use grasp_bench::planning::{default_parts, scene_config};
 use grasp_client::{ClientConfig, GraspClient};
 use grasp_planner::ObjectSurface;
 use grasp_proto::{convert, v1};
@@ -67,8 +67,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     );
     let mut requests = Vec::new();
     let mut points = Vec::new();
+    let parts = default_parts();
     for seed in 1..=args.scenes {
-        let parts: Vec<String> = DEFAULT_PARTS.iter().map(|s| (*s).to_owned()).collect();
         let sim = generate_scene(&scene_config(Preset::Heavy, seed, &parts))?;
         let bin = sim.scene.bin;
         points.push(sim.cloud.len() as f64);

@@ -3,14 +3,12 @@
 //! `GRASP_SIM_LONG=1` for more scenes.
 #![allow(clippy::unwrap_used)] // Test fixtures: a failed unwrap is a failed test.
 
-use grasp_bench::planning::request_for;
+use grasp_bench::planning::{request_for, scene_config};
 use grasp_planner::{ObjectSurface, catalogue, plan};
 use grasp_sim::{LiftParams, Preset, SceneConfig, SimScene, generate_scene, lift_test};
 
 fn single_part_scene(part: &str, seed: u64) -> SimScene {
-    let mut config = SceneConfig::new(Preset::Single, seed);
-    config.templates = vec![part.into()];
-    generate_scene(&config).unwrap()
+    generate_scene(&scene_config(Preset::Single, seed, &[part.into()])).unwrap()
 }
 
 /// Distance from the first part's centre to the nearest bin wall, horizontally.
