@@ -16,12 +16,6 @@ use tonic_health::pb::{
     HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient,
 };
 
-/// HTTP/2 stream flow-control window, bytes: a whole typical cloud (≈ 5 MB for 220k points
-/// with normals) fits in flight.
-const H2_STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
-/// HTTP/2 connection flow-control window, bytes (several concurrent calls).
-const H2_CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
-
 /// Why the client could not do what was asked.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
@@ -111,8 +105,10 @@ impl GraspClient {
                         // Windows sized for multi-megabyte clouds (HTTP/2's default is 64 KiB).
                         ep.connect_timeout(config.connect_timeout)
                             .tcp_nodelay(true)
-                            .initial_stream_window_size(Some(H2_STREAM_WINDOW_BYTES))
-                            .initial_connection_window_size(Some(H2_CONNECTION_WINDOW_BYTES))
+                            .initial_stream_window_size(Some(grasp_proto::H2_STREAM_WINDOW_BYTES))
+                            .initial_connection_window_size(Some(
+                                grasp_proto::H2_CONNECTION_WINDOW_BYTES,
+                            ))
                     })
                     .map_err(|err| ClientError::BadEndpoint {
                         endpoint: e.clone(),

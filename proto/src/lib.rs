@@ -23,4 +23,11 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
 /// The fully qualified service name, as health checks and reflection list it.
 pub const SERVICE_NAME: &str = "grasp.v1.GraspPlanner";
 
+/// HTTP/2 stream flow-control window both ends use, bytes: a whole typical cloud (≈ 5 MB for
+/// 220k points with normals) fits in flight, where the protocol's 64 KiB default stalls the
+/// sender on a window update every 64 KiB.
+pub const H2_STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
+/// HTTP/2 connection flow-control window both ends use, bytes (several concurrent calls).
+pub const H2_CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
+
 pub use convert::ConversionError;

@@ -28,12 +28,6 @@ use tonic_health::ServingStatus;
 pub use config::Config;
 use service::{GraspService, Shared};
 
-/// HTTP/2 stream flow-control window, bytes: a whole typical cloud (≈ 5 MB for 220k points
-/// with normals) fits in flight.
-const H2_STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
-/// HTTP/2 connection flow-control window, bytes (several concurrent calls).
-const H2_CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
-
 /// The addresses a started server is bound to.
 #[derive(Debug, Clone, Copy)]
 pub struct Bound {
@@ -114,8 +108,8 @@ pub async fn run(
     // HTTP/2 flow-control windows sized for multi-megabyte clouds: with the protocol's 64 KiB
     // default, a 5 MB request waits on a window update every 64 KiB.
     let serve = tonic::transport::Server::builder()
-        .initial_stream_window_size(Some(H2_STREAM_WINDOW_BYTES))
-        .initial_connection_window_size(Some(H2_CONNECTION_WINDOW_BYTES))
+        .initial_stream_window_size(Some(grasp_proto::H2_STREAM_WINDOW_BYTES))
+        .initial_connection_window_size(Some(grasp_proto::H2_CONNECTION_WINDOW_BYTES))
         .layer(metrics::MetricsLayer::new(shared.metrics.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)

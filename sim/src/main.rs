@@ -50,7 +50,7 @@ enum Command {
         /// Scene directory.
         #[arg(long)]
         scene: PathBuf,
-        /// Grasp JSON: {"gripper", "`position_m`", "`rotation_xyzw`", "`width_m`"}.
+        /// Grasp JSON: `{"gripper", "position_m", "rotation_xyzw", "width_m"}`.
         #[arg(long)]
         grasp: PathBuf,
         /// Closing force bound, newtons.

@@ -250,7 +250,7 @@ fn info_json(g: &v1::GripperInfo) -> serde_json::Value {
 }
 
 fn pose_json(p: Option<&v1::Pose>) -> serde_json::Value {
-    let p = p.copied().unwrap_or_default(); // Pose is not Copy.
+    let p = p.copied().unwrap_or_default();
     let t = p.position_m.unwrap_or_default();
     let q = p.orientation.unwrap_or_default();
     json!({ "position_m": [t.x, t.y, t.z], "orientation_xyzw": [q.x, q.y, q.z, q.w] })
