@@ -5,6 +5,7 @@
 
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use grasp_bench::planning::{default_parts, scene_config};
 use grasp_client::{ClientConfig, GraspClient};
 use grasp_planner::ObjectSurface;
@@ -157,7 +158,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             }
         }
         let _ = stop_tx.send(());
-        let _ = server.await;
+        // The server must shut down cleanly too: a failure there spoils the figures.
+        server.await.context("the server task panicked")??;
         anyhow::Ok((e2e, prepare, planning, grasps))
     })?;
     let (mut e2e, mut prepare, mut planning, mut grasps) = (e2e, prepare, planning, grasps);
