@@ -8,6 +8,10 @@ use serde::Serialize;
 
 /// Arguments of `grasp-bench plan`.
 #[derive(clap::Args)]
+#[expect(
+    clippy::struct_excessive_bools,
+    reason = "command-line switches, each independent of the others"
+)]
 pub struct Args {
     /// Print one JSON object instead of a table.
     #[arg(long)]

@@ -61,6 +61,10 @@ fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
+#[expect(
+    clippy::too_many_lines,
+    reason = "one measurement from server start to report, its steps in order"
+)]
 pub fn run(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(
         args.scenes > 0 && args.calls > 0 && args.n > 0,

@@ -66,7 +66,10 @@ pub fn write_png(path: &Path, cloud: &PointCloud, grasps: &[v1::Grasp]) -> anyho
             [255, 210, 0]
         };
         let tcp = pose.translation.vector;
-        let jaw = pose.rotation * grasp_planner::math::Vector3::x() * (g.width_m / 2.0);
+        // The jaw's direction is the gripper's own jaw axis, which the server turns into the
+        // scene frame for us (a spec may name any tool axis).
+        let Some(axis) = g.jaw_axis else { continue };
+        let jaw = grasp_planner::math::Vector3::new(axis.x, axis.y, axis.z) * (g.width_m / 2.0);
         let (a, b) = (
             to_px(tcp.x - jaw.x, tcp.y - jaw.y),
             to_px(tcp.x + jaw.x, tcp.y + jaw.y),

@@ -89,8 +89,8 @@ pub struct PointCloud {
     normals: Option<Vec<Vector3<f32>>>,
 }
 
-/// Tolerance on the length of a stored unit normal.
-const UNIT_TOLERANCE: f32 = 1e-3;
+/// [`crate::math::UNIT_LENGTH_TOLERANCE`] at the stored precision.
+const UNIT_TOLERANCE: f32 = crate::math::UNIT_LENGTH_TOLERANCE as f32;
 
 impl PointCloud {
     /// A cloud of positions only. Every coordinate must be finite.

@@ -31,12 +31,32 @@ impl BinSpec {
     /// Whether the corners are ordered and finite and the walls have thickness.
     #[must_use]
     pub fn is_valid(&self) -> bool {
-        (0..3).all(|k| {
-            self.inner_min_m[k].is_finite()
-                && self.inner_max_m[k].is_finite()
-                && self.inner_min_m[k] < self.inner_max_m[k]
-        }) && self.wall_thickness_m.is_finite()
-            && self.wall_thickness_m > 0.0
+        self.validate().is_ok()
+    }
+
+    /// The first condition of [`BinSpec::is_valid`] that fails, said with its field names.
+    pub fn validate(&self) -> Result<(), String> {
+        const AXES: [&str; 3] = ["x", "y", "z"];
+        for (k, axis) in AXES.iter().enumerate() {
+            let (lo, hi) = (self.inner_min_m[k], self.inner_max_m[k]);
+            if !(lo.is_finite() && hi.is_finite()) {
+                return Err(format!(
+                    "inner_min_m and inner_max_m must be finite ({axis}: {lo}, {hi})"
+                ));
+            }
+            if lo >= hi {
+                return Err(format!(
+                    "inner_min_m.{axis} = {lo} must be below inner_max_m.{axis} = {hi}"
+                ));
+            }
+        }
+        let t = self.wall_thickness_m;
+        if !(t.is_finite() && t > 0.0) {
+            return Err(format!(
+                "wall_thickness_m = {t} must be a positive number of metres"
+            ));
+        }
+        Ok(())
     }
 
     /// The floor and four walls as boxes: `(scene_from_box, half extents)`.
@@ -401,5 +421,86 @@ mod tests {
                     < 0.02
             );
         }
+    }
+
+    /// Brute-force oracle: whether `p` (tool frame) lies in the box `centre ± half` swept by
+    /// `t · shift`, `t ∈ [0, 1]` (the Minkowski sum of the box and the segment), by
+    /// intersecting the per-axis intervals of `t`. `None` when `p` lies within `margin` of
+    /// the boundary (where f32 rounding may go either way).
+    fn in_swept_box(
+        p: &Vector3,
+        centre: &Vector3,
+        half: &Vector3,
+        shift: &Vector3,
+        margin: Real,
+    ) -> Option<bool> {
+        let interval = |grow: Real| {
+            let (mut lo, mut hi) = (0.0f64, 1.0f64);
+            for k in 0..3 {
+                let (a, b) = (centre[k] - half[k] - grow, centre[k] + half[k] + grow);
+                if shift[k].abs() < 1e-15 {
+                    if p[k] < a || p[k] > b {
+                        return false;
+                    }
+                } else {
+                    let (t0, t1) = ((p[k] - a) / shift[k], (p[k] - b) / shift[k]);
+                    lo = lo.max(t0.min(t1));
+                    hi = hi.min(t0.max(t1));
+                }
+            }
+            lo <= hi
+        };
+        match (interval(margin), interval(-margin)) {
+            (false, _) => Some(false),
+            (true, true) => Some(true),
+            (true, false) => None,
+        }
+    }
+
+    #[test]
+    fn swept_box_containment_matches_a_brute_force_oracle() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut checked = [0usize; 2];
+        for _ in 0..200 {
+            let centre = Vector3::from_fn(|_, _| rng.random_range(-0.05..0.05));
+            let half = Vector3::from_fn(|_, _| rng.random_range(0.002..0.03));
+            let shift = Vector3::from_fn(|_, _| rng.random_range(-0.05..0.05));
+            let body = Body::Box {
+                center: Point3::from(centre),
+                half_extents: half,
+            };
+            let box_corners = corners(&body);
+            let sweep: Vec<Point3> = box_corners
+                .iter()
+                .copied()
+                .chain(box_corners.iter().map(|c| c + shift))
+                .collect();
+            let solid = hull(&sweep).unwrap();
+            let pose: Isometry3<f32> = nalgebra::convert(crate::math::perturbed(
+                &Pose::identity(),
+                Vector3::from_fn(|_, _| rng.random_range(-0.5..0.5)),
+                Vector3::from_fn(|_, _| rng.random_range(-3.0..3.0)),
+            ));
+            for _ in 0..50 {
+                // Near the swept box, half the points inside it.
+                let along = rng.random_range(-0.2..1.2);
+                let local = centre
+                    + shift * along
+                    + half.component_mul(&Vector3::from_fn(|_, _| rng.random_range(-1.5..1.5)));
+                let Some(inside) = in_swept_box(&local, &centre, &half, &shift, 1e-5) else {
+                    continue;
+                };
+                let scene = pose * P3::from(local.cast::<f32>());
+                assert_eq!(
+                    solid.contains(&pose, &scene),
+                    inside,
+                    "box {centre:?} ± {half:?} swept by {shift:?}, point {local:?}"
+                );
+                checked[usize::from(inside)] += 1;
+            }
+        }
+        // Both answers were exercised, many times.
+        assert!(checked[0] > 1000 && checked[1] > 1000, "{checked:?}");
     }
 }

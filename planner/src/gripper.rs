@@ -21,14 +21,12 @@ use serde::{Deserialize, Serialize};
 
 use crate::cloud::PointCloud;
 use crate::kdtree::PointIndex;
-use crate::math::{Point3, Real, Vector3};
+use crate::math::{Point3, Real, Rotation, UNIT_LENGTH_TOLERANCE, Vector3, unit_vector};
 
 /// Deepest pyramid a gripper precomputes (ISF's `L` may not exceed it).
 pub const MAX_PYRAMID_LEVELS: usize = 8;
 /// Most contact-surface points a gripper may carry in all (bounds every ISF run's cost).
 pub const MAX_SURFACE_POINTS: usize = 20_000;
-/// Tolerance on the length of a unit axis or normal given in a spec.
-const UNIT_TOLERANCE: Real = 1e-3;
 
 /// Why a gripper spec was rejected. Every variant names the field at fault.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -288,6 +286,8 @@ pub struct Gripper {
     surface: Vec<SurfacePoint>,
     /// `pyramid[l]`: indices into `surface` of the level-`l` sample (level 0 = all).
     pyramid: Vec<Vec<u32>>,
+    /// See [`Gripper::approach_symmetries`].
+    symmetries: Vec<Rotation>,
 }
 
 impl Gripper {
@@ -299,6 +299,10 @@ impl Gripper {
     }
 
     /// Validates a spec.
+    #[expect(
+        clippy::too_many_lines,
+        reason = "one check per spec field, in the order of the fields"
+    )]
     pub fn new(spec: GripperSpec) -> Result<Self, GripperError> {
         if spec.name.trim().is_empty() {
             return Err(GripperError::Empty {
@@ -322,7 +326,7 @@ impl Gripper {
         let jaw = unit("jaw_axis", spec.jaw_axis)?;
         let approach = unit("approach_axis", spec.approach_axis)?;
         let dot = jaw.dot(&approach);
-        if dot.abs() > UNIT_TOLERANCE {
+        if dot.abs() > UNIT_LENGTH_TOLERANCE {
             return Err(GripperError::AxesNotPerpendicular { dot });
         }
         if spec.fingers.len() < 2 {
@@ -389,6 +393,7 @@ impl Gripper {
             });
         }
         let pyramid = build_pyramid(&surface, fingers.len());
+        let symmetries = approach_symmetries(&approach, &surface, fingers.len());
         Ok(Self {
             d_min: spec.d_min_m,
             d_max: spec.d_max_m,
@@ -399,6 +404,7 @@ impl Gripper {
             palm,
             surface,
             pyramid,
+            symmetries,
             spec,
         })
     }
@@ -432,6 +438,15 @@ impl Gripper {
     #[must_use]
     pub fn approach_axis(&self) -> Vector3 {
         self.approach
+    }
+    /// The turns about the approach axis (tool frame, through the TCP) that map the contact
+    /// surfaces and their jaw motions onto themselves, the identity first: a parallel jaw's
+    /// half-turn, a three-finger gripper's third of a turn. Two grasps that differ by one
+    /// of these touch the part alike. (Collision bodies are not compared: an asymmetric palm
+    /// changes what a grasp may hit, not where it holds the part.)
+    #[must_use]
+    pub fn approach_symmetries(&self) -> &[Rotation] {
+        &self.symmetries
     }
     /// Jaw opening axis, tool frame (unit).
     #[must_use]
@@ -501,14 +516,12 @@ fn vec3(field: &str, v: [Real; 3]) -> Result<Vector3, GripperError> {
 
 fn unit(field: &str, v: [Real; 3]) -> Result<Vector3, GripperError> {
     let v = vec3(field, v)?;
-    let length = v.norm();
-    if (length - 1.0).abs() > UNIT_TOLERANCE {
-        return Err(GripperError::NotUnit {
+    unit_vector(&v)
+        .map(nalgebra::Unit::into_inner)
+        .map_err(|length| GripperError::NotUnit {
             field: field.to_owned(),
             length,
-        });
-    }
-    Ok(v / length)
+        })
 }
 
 fn body(field: &str, spec: &BodySpec) -> Result<Body, GripperError> {
@@ -730,6 +743,44 @@ fn voxel_sample(surface: &[SurfacePoint], members: &[u32], edge: Real) -> Vec<u3
     cells.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
     cells.dedup_by(|a, b| a.0 == b.0);
     cells.into_iter().map(|c| c.2).collect()
+}
+
+/// See [`Gripper::approach_symmetries`]. A turn by `2π/k` about the approach axis is a
+/// symmetry when every contact point lands within twice the surface's mean point spacing of
+/// a contact point whose normal is within 15° of its own and whose finger moves the same way;
+/// `k` runs from the number of fingers down to 2, and the first that holds gives the group.
+fn approach_symmetries(
+    approach: &Vector3,
+    surface: &[SurfacePoint],
+    fingers: usize,
+) -> Vec<Rotation> {
+    let identity = vec![Rotation::identity()];
+    let positions: Vec<Point3> = surface.iter().map(|s| s.p).collect();
+    let tolerance_m = 2.0 * mean_spacing(&positions);
+    let stored: Vec<nalgebra::Point3<f32>> = positions.iter().map(|p| p.cast::<f32>()).collect();
+    let index = PointIndex::build(&stored);
+    let axis = nalgebra::Unit::new_normalize(*approach);
+    let min_cos = 15f64.to_radians().cos();
+    let maps_onto_itself = |turn: &Rotation| {
+        surface.iter().all(|s| {
+            let q = turn * s.p;
+            index.nearest(&q.cast::<f32>()).is_some_and(|(j, _)| {
+                let t = &surface[j];
+                (t.p - q).norm() <= tolerance_m
+                    && t.n.dot(&(turn * s.n)) >= min_cos
+                    && (t.motion - turn * s.motion).norm() <= 1e-6 + 1e-3 * s.motion.norm()
+            })
+        })
+    };
+    for k in (2..=fingers.max(2)).rev() {
+        let step = std::f64::consts::TAU / k as Real;
+        if maps_onto_itself(&Rotation::from_axis_angle(&axis, step)) {
+            return (0..k)
+                .map(|m| Rotation::from_axis_angle(&axis, step * m as Real))
+                .collect();
+        }
+    }
+    identity
 }
 
 /// Mean distance from each point to its nearest other point.

@@ -240,6 +240,10 @@ struct Work {
 
 /// Runs ISF from `start`. Never panics on valid types and never returns NaN: degenerate
 /// cases end with a failing [`StopReason`].
+#[expect(
+    clippy::too_many_lines,
+    reason = "Algorithm 1 as one loop whose steps carry the paper's names; split, its order would be lost"
+)]
 pub fn isf(
     surface: &ObjectSurface,
     gripper: &Gripper,
@@ -424,6 +428,13 @@ pub fn evaluate_grasp(
     ))
 }
 
+impl IsfParams {
+    /// Checks every setting; [`isf`] refuses what this refuses.
+    pub fn validate(&self) -> Result<(), IsfError> {
+        check_params(self)
+    }
+}
+
 fn check_params(p: &IsfParams) -> Result<(), IsfError> {
     let bad = |name, value: Real, why| Err(IsfError::InvalidParameter { name, value, why });
     if p.levels == 0 || p.levels > MAX_PYRAMID_LEVELS {
@@ -470,7 +481,7 @@ fn check_params(p: &IsfParams) -> Result<(), IsfError> {
                 "must be zero or positive",
             );
         }
-        if !((prior.direction.norm() - 1.0).abs() < 1e-6) {
+        if crate::math::unit_vector(&prior.direction).is_err() {
             return bad(
                 "approach_prior.direction",
                 prior.direction.norm(),

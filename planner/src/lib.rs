@@ -23,7 +23,7 @@ pub use collision::BinSpec;
 pub use gripper::{Gripper, GripperError, GripperSpec};
 pub use isf::{IsfError, IsfParams, IsfResult, IsfStart, ObjectSurface, StopReason, isf};
 pub use plan::{
-    ApproachConstraint, Grasp, Mode, PlanError, PlanRequest, PlanResult, PlanStats, PlanStop,
-    ScoreParts, plan, plan_streaming,
+    ApproachConstraint, Bandit, Explorer, Grasp, Mode, PlanError, PlanRequest, PlanResult,
+    PlanStats, PlanStop, ScoreParts, plan, plan_streaming, plan_with_explorer,
 };
 pub use reach::RobotModel;

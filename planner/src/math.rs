@@ -58,3 +58,40 @@ pub fn perturbed(pose: &Pose, offset: Vector3, axis_angle: Vector3) -> Pose {
         rot * pose.rotation,
     )
 }
+
+/// Tolerance on the length of every vector or quaternion that must be of unit length (a
+/// spec's axes and normals, a request's approach direction, a wire pose's orientation): one
+/// part in a thousand, so that hand-typed values such as `0.707` pass.
+pub const UNIT_LENGTH_TOLERANCE: Real = 1e-3;
+
+/// `v` normalised, if its length is within [`UNIT_LENGTH_TOLERANCE`] of 1 and every
+/// component is finite; otherwise `Err` with the length found (NaN for a non-finite vector).
+pub fn unit_vector(v: &Vector3) -> Result<UnitVector3, Real> {
+    let length = v.norm();
+    if length.is_finite() && (length - 1.0).abs() <= UNIT_LENGTH_TOLERANCE {
+        Ok(UnitVector3::new_unchecked(v / length))
+    } else {
+        Err(if length.is_finite() {
+            length
+        } else {
+            Real::NAN
+        })
+    }
+}
+
+/// The rotation of the quaternion `[x, y, z, w]`, if its length is within
+/// [`UNIT_LENGTH_TOLERANCE`] of 1 and every component is finite; otherwise `Err` with the
+/// length found (NaN for a non-finite quaternion).
+pub fn unit_rotation(xyzw: [Real; 4]) -> Result<Rotation, Real> {
+    let q = nalgebra::Quaternion::new(xyzw[3], xyzw[0], xyzw[1], xyzw[2]);
+    let length = q.norm();
+    if length.is_finite() && (length - 1.0).abs() <= UNIT_LENGTH_TOLERANCE {
+        Ok(Rotation::from_quaternion(q))
+    } else {
+        Err(if length.is_finite() {
+            length
+        } else {
+            Real::NAN
+        })
+    }
+}

@@ -88,8 +88,8 @@ pub fn render_depth(
         for y in (v - r).max(0)..=(v + r).min(h as i64 - 1) {
             for x in (u - r).max(0)..=(u + r).min(w as i64 - 1) {
                 let cell = &mut depth_m[y as usize * w + x as usize];
-                // `NaN < z` is false, so an empty pixel takes the first depth.
-                if !(*cell <= z) {
+                // An empty pixel (NaN) takes the first depth, a filled one the nearer.
+                if cell.is_nan() || z < *cell {
                     *cell = z;
                 }
             }

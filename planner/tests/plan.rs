@@ -52,6 +52,20 @@ fn scene(parts: &[PointCloud]) -> ObjectSurface {
     ObjectSurface::new(cloud).unwrap()
 }
 
+/// Two pins apart on the floor: many more grasps than one plan needs.
+fn two_pins() -> ObjectSurface {
+    scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.06, 0.02, 0.06)])
+}
+
+/// Many runs and grasps wanted on [`two_pins`], so that the run budget binds.
+fn many_runs(max_isf_runs: usize) -> PlanRequest {
+    PlanRequest {
+        max_isf_runs,
+        max_grasps: 100,
+        ..request()
+    }
+}
+
 fn request() -> PlanRequest {
     PlanRequest {
         bin: Some(bin()),
@@ -106,13 +120,9 @@ fn distinct(a: &Grasp, b: &Grasp) -> bool {
 fn returned_grasps_are_pairwise_distinct() {
     // Many more runs than distinct grasps on two pins: most runs converge onto grasps already
     // found, and a better duplicate must not drift the set into near-identical pairs.
-    let surface = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.06, 0.02, 0.06)]);
+    let surface = two_pins();
     let g = catalogue::builtin("default").unwrap();
-    let r = PlanRequest {
-        max_isf_runs: 300,
-        max_grasps: 100,
-        ..request()
-    };
+    let r = many_runs(300);
     let result = plan(&surface, &g, &r).unwrap();
     assert!(result.grasps.len() >= 10, "{:?}", result.stats);
     assert!(result.stats.duplicates > 0, "no duplicates to suppress");
@@ -125,13 +135,9 @@ fn returned_grasps_are_pairwise_distinct() {
 
 #[test]
 fn same_seed_same_grasps() {
-    let surface = scene(&[pin_at(0.0, 0.0, 0.08), pin_at(0.06, 0.02, 0.06)]);
+    let surface = two_pins();
     let g = catalogue::builtin("default").unwrap();
-    let r = PlanRequest {
-        max_isf_runs: 40,
-        max_grasps: 100,
-        ..request()
-    };
+    let r = many_runs(40);
     let a = plan(&surface, &g, &r).unwrap();
     let b = plan(&surface, &g, &r).unwrap();
     assert_eq!(a.grasps, b.grasps);
@@ -222,30 +228,39 @@ fn fingers_through_a_bin_wall_are_rejected() {
     // Wall inside face at x = 0.15; the finger's outer face is 14 + 6 mm from the TCP.
     assert_eq!(check(0.140), Err(Hit::Bin));
     assert_eq!(check(0.100), Ok(()));
-    // And the planner keeps none of the grasps on a pin pressed against the wall.
-    let against_wall = scene(&[pin_at(0.138, 0.0, 0.08)]);
+    // And the planner keeps none of the grasps across a pin pressed against the wall, while
+    // it still grasps a free pin in the middle of the bin (so the check below is not passed
+    // by an empty plan).
+    let against_wall = scene(&[pin_at(0.138, 0.0, 0.08), pin_at(0.0, 0.0, 0.08)]);
     let r = PlanRequest {
-        max_isf_runs: 60,
+        max_isf_runs: 120,
+        max_grasps: 40,
         ..request()
     };
+    let on_wall_pin = |gr: &&Grasp| gr.scene_from_tool.translation.vector.x > 0.1;
     let result = plan(&against_wall, &g, &r).unwrap();
+    assert!(!result.grasps.is_empty(), "{:?}", result.stats);
+    assert!(result.stats.bin_collisions > 0, "{:?}", result.stats);
+    // A jaw across the wall pin would put a finger in the wall.
+    let through_wall: Vec<&Grasp> = result
+        .grasps
+        .iter()
+        .filter(on_wall_pin)
+        .filter(|gr| gr.jaw_axis.x.abs() > 0.5)
+        .collect();
     assert!(
-        result.grasps.iter().all(|gr| {
-            let jaw = gr.scene_from_tool.rotation * Vector3::x();
-            // Jaw across the pin would put a finger in the wall.
-            jaw.x.abs() < 0.5
-        }),
-        "a grasp through the wall was kept"
+        through_wall.is_empty(),
+        "grasps through the wall: {through_wall:?}"
     );
-    // Control: with no bin declared, the same pin is grasped across, so the check above is
+    // Control: with no bin declared, the wall pin is grasped across, so the check above is
     // what removed those grasps.
     let open = plan(&against_wall, &g, &PlanRequest { bin: None, ..r }).unwrap();
     assert!(
-        open.grasps.iter().any(|gr| {
-            let jaw = gr.scene_from_tool.rotation * Vector3::x();
-            jaw.x.abs() > 0.9
-        }),
-        "no grasp across the pin without the wall: {:?}",
+        open.grasps
+            .iter()
+            .filter(on_wall_pin)
+            .any(|gr| gr.jaw_axis.x.abs() > 0.9),
+        "no grasp across the wall pin without the wall: {:?}",
         open.stats
     );
 }
@@ -263,7 +278,10 @@ fn approach_from_below_is_unreachable() {
     };
     assert!(matches!(
         plan(&surface, &g, &up),
-        Err(PlanError::Contradiction(_))
+        Err(PlanError::InvalidParameter {
+            field: "approach",
+            ..
+        })
     ));
     // Without a bin, upward approaches are legal but the planner's cone still binds.
     let down = PlanRequest {
@@ -274,17 +292,26 @@ fn approach_from_below_is_unreachable() {
         ..request()
     };
     let result = plan(&surface, &g, &down).unwrap();
+    assert!(!result.grasps.is_empty(), "{:?}", result.stats);
     for grasp in &result.grasps {
         let approach = grasp.scene_from_tool.rotation * Vector3::z();
         assert!(approach.dot(&-Vector3::z()) >= 0.2f64.cos() - 1e-9);
     }
 }
 
+fn field_is(e: &PlanError, name: &str) -> bool {
+    matches!(e, PlanError::InvalidParameter { field, .. } if *field == name)
+}
+
 #[test]
+#[expect(
+    clippy::too_many_lines,
+    reason = "a table of cases, one per value rule"
+)]
 fn bad_requests_are_refused() {
     let surface = scene(&[pin_at(0.0, 0.0, 0.08)]);
     let g = catalogue::builtin("default").unwrap();
-    let check = |r: PlanRequest, want: fn(&PlanError) -> bool| {
+    let check = |r: PlanRequest, want: &dyn Fn(&PlanError) -> bool| {
         let err = plan(&surface, &g, &r).expect_err("accepted");
         assert!(want(&err), "{err}");
     };
@@ -293,7 +320,7 @@ fn bad_requests_are_refused() {
             max_grasps: 0,
             ..request()
         },
-        |e| matches!(e, PlanError::NoGraspsRequested),
+        &|e| field_is(e, "max_grasps"),
     );
     check(
         PlanRequest {
@@ -303,7 +330,7 @@ fn bad_requests_are_refused() {
             }),
             ..request()
         },
-        |e| matches!(e, PlanError::EmptyRegion),
+        &|e| matches!(e, PlanError::EmptyRegion) && e.to_string().starts_with("region"),
     );
     check(
         PlanRequest {
@@ -313,7 +340,7 @@ fn bad_requests_are_refused() {
             }),
             ..request()
         },
-        |e| matches!(e, PlanError::Contradiction(_)),
+        &|e| field_is(e, "region"),
     );
     check(
         PlanRequest {
@@ -327,21 +354,35 @@ fn bad_requests_are_refused() {
             }),
             ..request()
         },
-        |e| matches!(e, PlanError::Contradiction(_)),
+        &|e| field_is(e, "workspace"),
     );
     check(
         PlanRequest {
             mode: Mode::Learned,
             ..request()
         },
-        |e| matches!(e, PlanError::LearnedUnavailable),
+        &|e| matches!(e, PlanError::LearnedUnavailable),
     );
     check(
         PlanRequest {
             time_budget_s: Some(-1.0),
             ..request()
         },
-        |e| matches!(e, PlanError::InvalidParameter { .. }),
+        &|e| field_is(e, "time_budget_s"),
+    );
+    check(
+        PlanRequest {
+            time_budget_s: Some(0.0),
+            ..request()
+        },
+        &|e| field_is(e, "time_budget_s"),
+    );
+    check(
+        PlanRequest {
+            batch_size: 0,
+            ..request()
+        },
+        &|e| field_is(e, "batch_size"),
     );
     check(
         PlanRequest {
@@ -351,7 +392,27 @@ fn bad_requests_are_refused() {
             },
             ..request()
         },
-        |e| matches!(e, PlanError::InvalidParameter { .. }),
+        &|e| field_is(e, "approach.direction"),
+    );
+    check(
+        PlanRequest {
+            approach: ApproachConstraint {
+                direction: -Vector3::z(),
+                max_tilt_rad: 0.0,
+            },
+            ..request()
+        },
+        &|e| field_is(e, "approach.max_tilt_rad"),
+    );
+    check(
+        PlanRequest {
+            bin: Some(BinSpec {
+                wall_thickness_m: 0.0,
+                ..bin()
+            }),
+            ..request()
+        },
+        &|e| field_is(e, "bin") && e.to_string().contains("wall_thickness_m"),
     );
 }
 
@@ -442,4 +503,125 @@ fn lr_mate_forward_kinematics_matches_published_dimensions() {
     }
     // Out of reach: 1.5 m away.
     assert!(robot.inverse(&top_down([1.5, 0.0, 0.1], 0.0)).is_empty());
+}
+
+#[test]
+fn same_request_same_grasps_in_pools_of_one_and_two_threads() {
+    let surface = two_pins();
+    let g = catalogue::builtin("default").unwrap();
+    let r = many_runs(40);
+    let in_pool = |threads: usize| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+            .install(|| plan(&surface, &g, &r).unwrap())
+    };
+    let one = in_pool(1);
+    let two = in_pool(2);
+    assert!(!one.grasps.is_empty(), "{:?}", one.stats);
+    assert_eq!(one.grasps, two.grasps);
+    assert_eq!(one.stats.isf_runs, two.stats.isf_runs);
+}
+
+#[test]
+fn streaming_stops_at_max_grasps() {
+    // Two pins hold many more grasps than three, and a batch holds more than one run: the
+    // planner must stop consuming the batch at the third new grasp.
+    let surface = two_pins();
+    let g = catalogue::builtin("default").unwrap();
+    for batch_size in [1, 4, 16] {
+        let r = PlanRequest {
+            max_grasps: 3,
+            batch_size,
+            ..request()
+        };
+        let mut streamed = 0;
+        let result = grasp_planner::plan_streaming(&surface, &g, &r, &mut |_| {
+            streamed += 1;
+            true
+        })
+        .unwrap();
+        assert_eq!(streamed, 3, "batch {batch_size}: {:?}", result.stats);
+        assert_eq!(result.grasps.len(), 3);
+        assert_eq!(result.stats.stop, PlanStop::GraspsFound);
+    }
+}
+
+/// `spec` with every tool-frame quantity turned by `q` (a permutation of the axes, so that
+/// axis-aligned boxes stay axis-aligned).
+fn turned(
+    spec: &grasp_planner::GripperSpec,
+    q: &nalgebra::Matrix3<Real>,
+) -> grasp_planner::GripperSpec {
+    let v = |a: [Real; 3]| -> [Real; 3] { (q * Vector3::from(a)).into() };
+    let abs = |a: [Real; 3]| -> [Real; 3] { v(a).map(Real::abs) };
+    let body = |b: &grasp_planner::gripper::BodySpec| match b {
+        grasp_planner::gripper::BodySpec::Box {
+            center_m,
+            half_extents_m,
+        } => grasp_planner::gripper::BodySpec::Box {
+            center_m: v(*center_m),
+            half_extents_m: abs(*half_extents_m),
+        },
+        grasp_planner::gripper::BodySpec::Hull { points_m } => {
+            grasp_planner::gripper::BodySpec::Hull {
+                points_m: points_m.iter().map(|p| v(*p)).collect(),
+            }
+        }
+    };
+    let mut out = spec.clone();
+    out.jaw_axis = v(spec.jaw_axis);
+    out.approach_axis = v(spec.approach_axis);
+    out.palm = spec.palm.iter().map(body).collect();
+    for f in &mut out.fingers {
+        f.axis = f.axis.map(v);
+        f.surface.points_m = f.surface.points_m.iter().map(|p| v(*p)).collect();
+        f.surface.normals = f.surface.normals.iter().map(|p| v(*p)).collect();
+        if let Some(mesh) = &mut f.surface.mesh {
+            mesh.vertices_m = mesh.vertices_m.iter().map(|p| v(*p)).collect();
+        }
+        f.collision = f.collision.iter().map(body).collect();
+    }
+    out
+}
+
+#[test]
+fn a_gripper_with_turned_tool_axes_gives_the_same_plan_turned() {
+    // The cyclic permutation x → y → z → x: the approach axis becomes tool x, the jaw tool y.
+    let q = nalgebra::Matrix3::new(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+    let q_rot = nalgebra::UnitQuaternion::from_matrix(&q);
+    let surface = two_pins();
+    let r = many_runs(40);
+    let mut compared = 0;
+    for name in catalogue::BUILTIN_NAMES {
+        let g = catalogue::builtin(name).unwrap();
+        let g_turned = grasp_planner::Gripper::new(turned(g.spec(), &q)).unwrap();
+        assert_eq!(g_turned.approach_axis(), Vector3::x());
+        assert_eq!(
+            g.approach_symmetries().len(),
+            g_turned.approach_symmetries().len(),
+            "{name}: symmetry lost in the turn"
+        );
+        let a = plan(&surface, &g, &r).unwrap();
+        let b = plan(&surface, &g_turned, &r).unwrap();
+        assert_eq!(a.grasps.len(), b.grasps.len(), "{name}");
+        assert_eq!(a.stats.isf_iterations, b.stats.isf_iterations, "{name}");
+        assert_eq!(a.stats.fit_failures, b.stats.fit_failures, "{name}");
+        compared += a.grasps.len();
+        for (x, y) in a.grasps.iter().zip(&b.grasps) {
+            let moved = (x.scene_from_tool.translation.vector
+                - y.scene_from_tool.translation.vector)
+                .norm();
+            // The turned tool frame: scene_from_tool' = scene_from_tool · q⁻¹.
+            let turn = (x.scene_from_tool.rotation * q_rot.inverse())
+                .angle_to(&y.scene_from_tool.rotation);
+            assert!(moved < 1e-6 && turn < 1e-6, "{name}: {moved} m, {turn} rad");
+            assert!((x.approach - y.approach).norm() < 1e-6, "{name}");
+            assert!((x.jaw_axis - y.jaw_axis).norm() < 1e-6, "{name}");
+            assert!((x.width_m - y.width_m).abs() < 1e-9, "{name}");
+        }
+    }
+    // Not every built-in finds grasps on 20 mm pins, but some must, or nothing was compared.
+    assert!(compared >= 5, "{compared} grasps compared");
 }

@@ -5,8 +5,8 @@ use grasp_planner::cloud::{Aabb, CloudError, PointCloud};
 use grasp_planner::gripper::{
     BodySpec, FingerSpec, GripperError, GripperSpec, MeshSpec, SurfaceSpec,
 };
-use grasp_planner::math::{Pose, Rotation, Vector3};
-use nalgebra::{Point3, Quaternion, Translation3, UnitQuaternion};
+use grasp_planner::math::{Pose, Rotation, Vector3, unit_rotation};
+use nalgebra::{Point3, Translation3};
 
 use crate::v1;
 
@@ -14,8 +14,6 @@ use crate::v1;
 pub const BYTES_PER_POINT: usize = 12;
 /// Neighbours for normal estimation when a request does not say.
 pub const DEFAULT_NORMAL_NEIGHBOURS: usize = 16;
-/// Tolerance on the length of a quaternion or direction given on the wire.
-const UNIT_TOLERANCE: f64 = 1e-3;
 
 /// A request field that cannot be turned into a planner value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -223,19 +221,6 @@ pub fn required_vec3(field: &str, v: Option<&v1::Vec3>) -> Result<Vector3, Conve
     vec3(field, v.ok_or_else(|| missing(field))?)
 }
 
-/// A wire unit direction (normalised after checking its length).
-pub fn unit_vec3(field: &str, v: &v1::Vec3) -> Result<Vector3, ConversionError> {
-    let out = vec3(field, v)?;
-    let length = out.norm();
-    if (length - 1.0).abs() > UNIT_TOLERANCE {
-        return Err(invalid(
-            field,
-            format!("must be a unit vector (its length is {length})"),
-        ));
-    }
-    Ok(out / length)
-}
-
 /// The wire form of a vector.
 #[must_use]
 pub fn to_vec3(v: &Vector3) -> v1::Vec3 {
@@ -269,17 +254,12 @@ pub fn pose(field: &str, p: &v1::Pose) -> Result<Pose, ConversionError> {
     })?;
     let rotation = match &p.orientation {
         None => Rotation::identity(),
-        Some(q) => {
-            let quat = Quaternion::new(q.w, q.x, q.y, q.z);
-            let norm = quat.norm();
-            if !norm.is_finite() || (norm - 1.0).abs() > UNIT_TOLERANCE {
-                return Err(invalid(
-                    format!("{field}.orientation"),
-                    format!("must be a unit quaternion (its length is {norm})"),
-                ));
-            }
-            UnitQuaternion::from_quaternion(quat)
-        }
+        Some(q) => unit_rotation([q.x, q.y, q.z, q.w]).map_err(|length| {
+            invalid(
+                format!("{field}.orientation"),
+                format!("must be a unit quaternion (its length is {length})"),
+            )
+        })?,
     };
     Ok(Pose::from_parts(Translation3::from(t), rotation))
 }
@@ -299,24 +279,15 @@ pub fn to_pose(p: &Pose) -> v1::Pose {
     }
 }
 
-/// A wire box: both corners required, finite, `min < max` on every axis.
+/// A wire box: both corners required and finite (their order is a value rule the planner
+/// checks, see `PlanRequest::validate`).
 pub fn aabb(field: &str, b: &v1::Box3) -> Result<Aabb, ConversionError> {
     let min = required_vec3(&format!("{field}.min_m"), b.min_m.as_ref())?;
     let max = required_vec3(&format!("{field}.max_m"), b.max_m.as_ref())?;
-    let out = Aabb {
+    Ok(Aabb {
         min: min.into(),
         max: max.into(),
-    };
-    if !out.is_valid() {
-        return Err(invalid(
-            field,
-            format!(
-                "min_m {:?} must be below max_m {:?} on every axis",
-                out.min, out.max
-            ),
-        ));
-    }
-    Ok(out)
+    })
 }
 
 /// The wire form of a box.
@@ -593,11 +564,6 @@ mod tests {
                 .to_string()
                 .starts_with("robot.scene_from_base.orientation")
         );
-        let flat = v1::Box3 {
-            min_m: Some(from_arr([0.0; 3])),
-            max_m: Some(from_arr([1.0, 1.0, 0.0])),
-        };
-        assert!(aabb("region", &flat).is_err());
         assert_eq!(
             aabb("region", &v1::Box3::default()).unwrap_err(),
             missing("region.min_m")

@@ -1,12 +1,11 @@
 //! Planning request and reply conversions.
 
-use grasp_planner::math::Vector3;
 use grasp_planner::{
     ApproachConstraint, BinSpec, Grasp, Mode, PlanRequest, PlanResult, PlanStats, PlanStop,
     RobotModel,
 };
 
-use crate::convert::{ConversionError, aabb, pose, required_vec3, to_pose, unit_vec3};
+use crate::convert::{ConversionError, aabb, pose, required_vec3, to_pose, to_vec3, vec3};
 use crate::v1;
 
 fn invalid(field: &str, why: impl Into<String>) -> ConversionError {
@@ -17,45 +16,29 @@ fn invalid(field: &str, why: impl Into<String>) -> ConversionError {
 }
 
 /// The planner request for a wire request (everything but the cloud and the gripper, which
-/// the server decodes and resolves itself). `time_budget_s` is the request's own budget;
-/// the server tightens it to the deadline.
+/// the server decodes and resolves itself). This checks structure only: presence, enums and
+/// the wire's "0 or unset means the default"; the values are checked once, by
+/// `PlanRequest::validate`, whose errors name the same wire fields. `time_budget_s` is the
+/// request's own budget; the server tightens it to the deadline.
 pub fn plan_request(r: &v1::PlanGraspsRequest) -> Result<PlanRequest, ConversionError> {
     let defaults = PlanRequest::default();
     let approach = match &r.approach {
-        None => ApproachConstraint::default(),
+        None => defaults.approach,
         Some(a) => ApproachConstraint {
-            direction: a
-                .direction
-                .as_ref()
-                .map_or(Ok(-Vector3::z()), |d| unit_vec3("approach.direction", d))?,
-            max_tilt_rad: match a.max_tilt_rad {
-                None => ApproachConstraint::default().max_tilt_rad,
-                Some(t) if t.is_finite() && t > 0.0 && t <= std::f64::consts::PI => t,
-                Some(t) => {
-                    return Err(invalid(
-                        "approach.max_tilt_rad",
-                        format!("{t} is not in (0, pi]"),
-                    ));
-                }
+            direction: match &a.direction {
+                None => defaults.approach.direction,
+                Some(d) => vec3("approach.direction", d)?,
             },
+            max_tilt_rad: a.max_tilt_rad.unwrap_or(defaults.approach.max_tilt_rad),
         },
     };
     let bin = match &r.bin {
         None => None,
-        Some(b) => {
-            let bin = BinSpec {
-                inner_min_m: required_vec3("bin.inner_min_m", b.inner_min_m.as_ref())?.into(),
-                inner_max_m: required_vec3("bin.inner_max_m", b.inner_max_m.as_ref())?.into(),
-                wall_thickness_m: b.wall_thickness_m,
-            };
-            if !bin.is_valid() {
-                return Err(invalid(
-                    "bin",
-                    "inner_min_m must be below inner_max_m on every axis and wall_thickness_m positive",
-                ));
-            }
-            Some(bin)
-        }
+        Some(b) => Some(BinSpec {
+            inner_min_m: required_vec3("bin.inner_min_m", b.inner_min_m.as_ref())?.into(),
+            inner_max_m: required_vec3("bin.inner_max_m", b.inner_max_m.as_ref())?.into(),
+            wall_thickness_m: b.wall_thickness_m,
+        }),
     };
     let robot = match &r.robot {
         None => None,
@@ -83,32 +66,16 @@ pub fn plan_request(r: &v1::PlanGraspsRequest) -> Result<PlanRequest, Conversion
         Ok(v1::Mode::Learned) => Mode::Learned,
         Err(_) => return Err(invalid("mode", format!("unknown mode {}", r.mode))),
     };
-    let time_budget_s = match r.time_budget_s {
-        0.0 => None,
-        t if t.is_finite() && t > 0.0 => Some(t),
-        t => {
-            return Err(invalid(
-                "time_budget_s",
-                format!("{t} is not a positive number of seconds (0 means none)"),
-            ));
-        }
-    };
-    let pregrasp_offset_m = match r.pregrasp_offset_m {
-        None => defaults.pregrasp_offset_m,
-        Some(d) if d.is_finite() && d >= 0.0 => d,
-        Some(d) => {
-            return Err(invalid(
-                "pregrasp_offset_m",
-                format!("{d} is not a non-negative number of metres"),
-            ));
-        }
-    };
+    // The wire's 0 is "none" (a proto3 scalar cannot be unset); anything else is the planner's
+    // to judge.
+    let time_budget_s = (r.time_budget_s != 0.0).then_some(r.time_budget_s);
     let or = |v: u32, d: usize| if v == 0 { d } else { v as usize };
     Ok(PlanRequest {
         region: r.region.as_ref().map(|b| aabb("region", b)).transpose()?,
         max_grasps: or(r.max_grasps, defaults.max_grasps),
         time_budget_s,
         max_isf_runs: or(r.max_isf_runs, defaults.max_isf_runs),
+        batch_size: or(r.batch_size, defaults.batch_size),
         seed: r.seed,
         approach,
         bin,
@@ -120,7 +87,7 @@ pub fn plan_request(r: &v1::PlanGraspsRequest) -> Result<PlanRequest, Conversion
         robot,
         mode,
         clusters: or(r.clusters, defaults.clusters),
-        pregrasp_offset_m,
+        pregrasp_offset_m: r.pregrasp_offset_m.unwrap_or(defaults.pregrasp_offset_m),
         isf: defaults.isf,
     })
 }
@@ -145,6 +112,8 @@ pub fn to_grasp(rank: usize, g: &Grasp) -> v1::Grasp {
         }),
         coverage: g.coverage.clone(),
         open_width_m: g.open_width_m,
+        approach: Some(to_vec3(&g.approach)),
+        jaw_axis: Some(to_vec3(&g.jaw_axis)),
     }
 }
 
@@ -169,6 +138,7 @@ pub fn to_stats(s: &PlanStats, points: usize, prepare_s: f64) -> v1::PlanStats {
             PlanStop::TimeBudget => v1::PlanStop::TimeBudget,
             PlanStop::RunBudget => v1::PlanStop::RunBudget,
             PlanStop::Cancelled => v1::PlanStop::Cancelled,
+            PlanStop::Exhausted => v1::PlanStop::Exhausted,
         }
         .into(),
         points: count(points),
@@ -200,12 +170,17 @@ pub fn to_response(
 mod tests {
     use super::*;
 
+    /// A wire request edited by `edit` is refused, by the conversion or by the planner's
+    /// validation, with an error that names `field`.
     fn check(edit: impl FnOnce(&mut v1::PlanGraspsRequest), field: &str) {
         let mut r = v1::PlanGraspsRequest::default();
         edit(&mut r);
-        let err = plan_request(&r).unwrap_err();
+        let err = match plan_request(&r) {
+            Err(e) => e.to_string(),
+            Ok(request) => request.validate().expect_err("accepted").to_string(),
+        };
         assert!(
-            err.to_string().starts_with(field),
+            err.starts_with(field),
             "expected an error naming {field}, got: {err}"
         );
     }
@@ -214,29 +189,40 @@ mod tests {
     fn defaults_match_the_planner() {
         let r = plan_request(&v1::PlanGraspsRequest::default()).unwrap();
         assert_eq!(r, PlanRequest::default());
+        r.validate().unwrap();
+    }
+
+    #[test]
+    fn zero_time_budget_means_none() {
+        let r = plan_request(&v1::PlanGraspsRequest::default()).unwrap();
+        assert_eq!(r.time_budget_s, None);
     }
 
     #[test]
     fn bad_fields_are_named() {
         let v = |x, y, z| Some(v1::Vec3 { x, y, z });
+        let approach = |direction, max_tilt_rad| {
+            Some(v1::ApproachConstraint {
+                direction,
+                max_tilt_rad,
+            })
+        };
         check(|r| r.time_budget_s = f64::NAN, "time_budget_s");
         check(|r| r.time_budget_s = -1.0, "time_budget_s");
         check(
-            |r| {
-                r.approach = Some(v1::ApproachConstraint {
-                    direction: v(0.0, 0.0, -2.0),
-                    max_tilt_rad: None,
-                });
-            },
+            |r| r.approach = approach(v(0.0, 0.0, -2.0), None),
             "approach.direction",
         );
         check(
-            |r| {
-                r.approach = Some(v1::ApproachConstraint {
-                    direction: None,
-                    max_tilt_rad: Some(4.0),
-                });
-            },
+            |r| r.approach = approach(v(0.0, f64::NAN, -1.0), None),
+            "approach.direction",
+        );
+        check(
+            |r| r.approach = approach(None, Some(4.0)),
+            "approach.max_tilt_rad",
+        );
+        check(
+            |r| r.approach = approach(None, Some(0.0)),
             "approach.max_tilt_rad",
         );
         check(
@@ -269,6 +255,7 @@ mod tests {
         );
         check(|r| r.mode = 7, "mode");
         check(|r| r.pregrasp_offset_m = Some(-0.1), "pregrasp_offset_m");
+        check(|r| r.batch_size = 100_000, "batch_size");
         check(
             |r| {
                 r.robot = Some(v1::RobotModel {

@@ -12,7 +12,8 @@ use axum::routing::get;
 
 use crate::service::Shared;
 
-/// The admin routes.
+/// The admin port's routes: `/metrics` (Prometheus text), `/live` and `/ready` (503 while
+/// draining).
 pub fn router(shared: Arc<Shared>) -> Router {
     Router::new()
         .route("/metrics", get(metrics))

@@ -152,7 +152,7 @@ impl Config {
         }
     }
 
-    /// The longest plan.
+    /// Cap on one plan's time budget (`--max-plan-time-s`).
     #[must_use]
     pub fn max_plan_time(&self) -> Duration {
         Duration::from_secs_f64(self.max_plan_time_s)

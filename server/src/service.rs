@@ -63,15 +63,15 @@ impl Drop for CancelOnDrop {
 /// State shared by the handlers and the admin port.
 #[derive(Debug)]
 pub struct Shared {
-    /// The gripper catalogue.
+    /// Built-in grippers and those loaded from `--grippers-dir`, by name.
     pub catalogue: Catalogue,
-    /// The metrics.
+    /// Prometheus registry and the instruments the handlers update.
     pub metrics: Arc<Metrics>,
     /// Set on shutdown: new plans are refused with `UNAVAILABLE`, `/ready` answers 503.
     pub draining: AtomicBool,
     /// Most points per cloud.
     pub max_points: usize,
-    /// The longest plan.
+    /// Cap on one plan's time budget (`--max-plan-time-s`), whatever the client's deadline.
     pub max_plan_time: std::time::Duration,
     /// One permit per plan that may run.
     pub plan_slots: Arc<Semaphore>,
@@ -140,6 +140,9 @@ impl Shared {
         let request = request.into_inner();
         let gripper = self.resolve_gripper("gripper", request.gripper.as_ref())?;
         let plan = plan::plan_request(&request)?;
+        // Every value rule, before a slot is taken or the cloud decoded (the budget is
+        // tightened to the deadline later, after the request's own was checked).
+        plan.validate()?;
         if self.draining.load(Ordering::Acquire) {
             self.metrics.shed("draining");
             return Err(ServiceError::Draining);
@@ -241,7 +244,8 @@ impl Shared {
     }
 }
 
-/// The service.
+/// The `grasp.v1.GraspPlanner` handlers: thin wrappers that convert, admit and call the
+/// planner on a blocking thread.
 #[derive(Debug, Clone)]
 pub struct GraspService {
     shared: Arc<Shared>,

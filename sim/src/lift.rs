@@ -158,6 +158,10 @@ const CONTACT_BALL_M: f32 = 0.0005;
 const FINGER_MASS_KG: f32 = 0.05;
 
 /// Runs the lift test of the grasp `base_from_tool` at `width_m`.
+#[expect(
+    clippy::too_many_lines,
+    reason = "the phases of one lift in the order they happen: approach, close, lift, hold"
+)]
 pub fn lift_test(
     scene: &Scene,
     gripper: &Gripper,
@@ -367,13 +371,16 @@ impl Obstacles {
     }
 }
 
+/// Solids placed in a frame: `(frame_from_solid, shape)`.
+type Solids = Vec<(Isometry3<f32>, SharedShape)>;
+
 /// The gripper as solids in the tool frame with the jaw at a given opening.
 struct Hand {
     /// Palm solids.
-    palm: Vec<(Isometry3<f32>, SharedShape)>,
+    palm: Solids,
     /// Per finger: its solids in the finger frame (= tool frame at `d0`), and the finger frame's
     /// offset from the tool frame at the opening.
-    fingers: Vec<(Vec<(Isometry3<f32>, SharedShape)>, Vector3)>,
+    fingers: Vec<(Solids, Vector3)>,
 }
 
 fn body_shape(body: &Body) -> Option<(Isometry3<f32>, SharedShape)> {

@@ -301,7 +301,8 @@ mod tests {
             ascii.push_str(" facet normal 0 0 0\n  outer loop\n");
             binary.extend_from_slice(&[0u8; 12]);
             for v in t {
-                ascii.push_str(&format!("   vertex {} {} {}\n", v[0], v[1], v[2]));
+                use std::fmt::Write as _;
+                writeln!(ascii, "   vertex {} {} {}", v[0], v[1], v[2]).unwrap();
                 for c in v {
                     binary.extend_from_slice(&c.to_le_bytes());
                 }

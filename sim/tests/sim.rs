@@ -1,5 +1,11 @@
 //! The sim's acceptance tests: reproducibility, physical plausibility, sensor realism and the
-//! lift test in both directions. `GRASP_SIM_LONG=1` also runs them on a heavy scene.
+//! lift test in both directions. The heavy-scene check is long in a debug build: it is
+//! `#[ignore]`d, and `cargo test -p grasp-sim -- --ignored` runs it.
+
+#![allow(
+    clippy::unwrap_used,
+    reason = "test fixtures: a failed unwrap is a failed test"
+)]
 
 use grasp_planner::math::{Point3, Vector3, pose_from_axes};
 use grasp_sim::io::{ply_bytes, read_scene_dir, write_scene_dir};
@@ -9,10 +15,6 @@ use grasp_sim::{
 };
 use nalgebra::Isometry3;
 use parry3d::shape::{ConvexPolyhedron, Cuboid};
-
-fn long() -> bool {
-    std::env::var_os("GRASP_SIM_LONG").is_some_and(|v| v == "1")
-}
 
 fn scene_of(preset: Preset, seed: u64, parts: &[&str]) -> SimScene {
     let mut config = SceneConfig::new(preset, seed);
@@ -126,10 +128,8 @@ fn a_light_scene_is_physically_plausible() {
 }
 
 #[test]
+#[ignore = "long in a debug build (about a minute): run with --ignored"]
 fn a_heavy_scene_is_physically_plausible() {
-    if !long() {
-        return;
-    }
     let sim = scene_of(Preset::Heavy, 7, &[]);
     assert!(sim.scene.parts.len() >= 20);
     check_plausible(&sim);

@@ -142,8 +142,28 @@ impl Drop for Server {
 fn sim_cloud() -> &'static PointCloud {
     static CLOUD: OnceLock<PointCloud> = OnceLock::new();
     CLOUD.get_or_init(|| {
-        let config = grasp_sim::SceneConfig::new(grasp_sim::Preset::Single, 3);
-        grasp_sim::generate_scene(&config).expect("sim scene").cloud
+        // The part the default gripper is shaped for, so that the comparison has grasps.
+        let mut config = grasp_sim::SceneConfig::new(grasp_sim::Preset::Single, 3);
+        config.templates = vec!["pin_d20".to_owned()];
+        let bin = config.bin.spec();
+        // Without the bin's floor and walls (this request declares no bin): what the cameras
+        // saw of the part.
+        let inside = grasp_planner::Aabb {
+            min: [
+                bin.inner_min_m[0] + 0.005,
+                bin.inner_min_m[1] + 0.005,
+                bin.inner_min_m[2] + 0.004,
+            ],
+            max: [
+                bin.inner_max_m[0] - 0.005,
+                bin.inner_max_m[1] - 0.005,
+                bin.inner_max_m[2] + 0.1,
+            ],
+        };
+        grasp_sim::generate_scene(&config)
+            .expect("sim scene")
+            .cloud
+            .crop(&inside)
     })
 }
 
@@ -184,10 +204,8 @@ async fn grasps_over_grpc_match_an_in_process_plan() {
     let server = Server::start(&["--max-plan-time-s", "300"]);
     let sim = check_matches_in_process(&server, sim_cloud(), "sim").await;
     let pin = check_matches_in_process(&server, &pin_cloud(), "pin").await;
-    assert!(
-        pin > 0,
-        "the exact pin yields grasps (the sim scene gave {sim})"
-    );
+    assert!(sim > 0, "the sim scene of a pin yields grasps");
+    assert!(pin > 0, "the exact pin yields grasps");
 }
 
 /// Plans `cloud` in-process, through graspctl (from a PLY file) and through the library
@@ -850,7 +868,11 @@ async fn bad_inputs_get_the_right_status_and_the_server_keeps_serving() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn thirty_two_clients_at_once_get_answers_or_clean_shedding() {
     let server = Server::start(&["--max-concurrent-plans", "2", "--max-queued-plans", "4"]);
-    let request = plan_request(&pin_cloud(), 2, 15, 3);
+    // Each plan runs its whole second (more grasps and runs than it can reach), so the 32
+    // arrive while the first six hold the two slots and four queue places: the rest must be
+    // shed.
+    let mut request = plan_request(&pin_cloud(), 1000, 1_000_000, 3);
+    request.time_budget_s = 1.0;
     let mut tasks = Vec::new();
     for _ in 0..32 {
         let (endpoint, request) = (server.endpoint(), request.clone());
@@ -889,6 +911,7 @@ async fn thirty_two_clients_at_once_get_answers_or_clean_shedding() {
         }
     }
     assert_eq!(ok + shed, 32);
+    assert!(shed > 0, "32 clients against 6 places, none shed");
     assert!(
         ok >= 6,
         "slots plus queue places are served ({ok} ok, {shed} shed)"
@@ -924,4 +947,8 @@ async fn a_short_deadline_returns_the_grasps_found_by_then() {
     let stats = reply.stats.unwrap();
     assert_eq!(stats.stop, v1::PlanStop::TimeBudget as i32, "{stats:?}");
     assert!(stats.isf_runs > 0);
+    assert!(
+        !reply.grasps.is_empty(),
+        "the grasps found by the deadline are returned: {stats:?}"
+    );
 }

@@ -103,6 +103,10 @@ fn main() -> ExitCode {
     }
 }
 
+#[expect(
+    clippy::too_many_lines,
+    reason = "one match arm per subcommand, each a few lines of calls"
+)]
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     anyhow::ensure!(
         cli.deadline_s.is_finite() && cli.deadline_s > 0.0,
@@ -256,12 +260,10 @@ fn pose_json(p: Option<&v1::Pose>) -> serde_json::Value {
     json!({ "position_m": [t.x, t.y, t.z], "orientation_xyzw": [q.x, q.y, q.z, q.w] })
 }
 
-fn approach(p: Option<&v1::Pose>) -> [f64; 3] {
-    p.and_then(|p| grasp_proto::convert::pose("grasp", p).ok())
-        .map_or([0.0; 3], |pose| {
-            let z = pose.rotation * grasp_planner::math::Vector3::z();
-            [z.x, z.y, z.z]
-        })
+/// A scene-frame direction the server reports on a grasp (the gripper's own axes turned by
+/// the grasp pose); zero when the server sent none.
+fn direction(v: Option<&v1::Vec3>) -> [f64; 3] {
+    v.map_or([0.0; 3], |v| [v.x, v.y, v.z])
 }
 
 fn plan_json(r: &v1::PlanGraspsResponse) -> serde_json::Value {
@@ -273,7 +275,8 @@ fn plan_json(r: &v1::PlanGraspsResponse) -> serde_json::Value {
             json!({
                 "rank": g.rank, "score": g.score, "fitting_error": g.fitting_error, "width_m": g.width_m,
                 "open_width_m": g.open_width_m, "scene_from_tool": pose_json(g.scene_from_tool.as_ref()),
-                "pregrasp": pose_json(g.pregrasp.as_ref()), "approach": approach(g.scene_from_tool.as_ref()),
+                "pregrasp": pose_json(g.pregrasp.as_ref()), "approach": direction(g.approach.as_ref()),
+                "jaw_axis": direction(g.jaw_axis.as_ref()),
                 "coverage": g.coverage,
                 "score_parts": { "fit": parts.fit, "coverage": parts.coverage, "antipodality": parts.antipodality, "centring": parts.centring, "clearance": parts.clearance },
             })
@@ -303,7 +306,7 @@ fn print_table(r: &v1::PlanGraspsResponse) {
             .as_ref()
             .and_then(|p| p.position_m)
             .unwrap_or_default();
-        let a = approach(g.scene_from_tool.as_ref());
+        let a = direction(g.approach.as_ref());
         println!(
             "{:>4} {:>6.3} {:>10.2e} {:>8.2}  {:>8.1} {:>8.1} {:>8.1}  {:>6.3} {:>6.3} {:>6.3}",
             g.rank,

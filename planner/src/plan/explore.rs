@@ -1,0 +1,487 @@
+//! Where ISF starts: the [`Explorer`] seam and the paper's baseline explorer, [`Bandit`].
+//!
+//! An explorer proposes a batch of ISF starts, each tagged with an *arm* (a cluster, an image
+//! region: whatever the explorer learns over), and is told each start's outcome, in proposal
+//! order, before it proposes the next batch. The planner owns everything else: running ISF,
+//! the checks, the grasp set, the ranking.
+//!
+//! **Adding an explorer** (e.g. the learned region proposer, in a crate of its own that
+//! depends on `grasp-planner`): implement [`Explorer`] on a type built from the prepared
+//! [`Scene`] (the cloud and its KD-tree, the gripper, the request, the region of interest,
+//! the declared bin's points), make starts with [`start_at`] (it turns a scene-frame approach
+//! and jaw direction into a start in the gripper's own tool axes), and call
+//! [`super::plan_with_explorer`] with its constructor. A network that scores image regions
+//! renders the scene with `crate::render`, proposes its top peaks as starts (one arm per
+//! peak), and can wrap a [`Bandit`] to fall back on when its proposals stop paying, tagging
+//! each start's [`Proposal::source`] so the grasps say which explorer found them.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use crate::collision::BinSpec;
+use crate::gripper::Gripper;
+use crate::isf::{IsfStart, ObjectSurface};
+use crate::kmeans::kmeans;
+use crate::math::{Point3, Pose, Real, Rotation, Vector3, pose_from_axes};
+
+use super::select::SameGrasp;
+use super::{Grasp, PlanError, PlanRequest};
+
+/// The prepared scene every explorer and the evaluation share.
+pub struct Scene<'a> {
+    /// The cloud and its KD-tree.
+    pub surface: &'a ObjectSurface,
+    /// The gripper.
+    pub gripper: &'a Gripper,
+    /// The request (validated).
+    pub request: &'a PlanRequest,
+    /// Cloud indices inside the region of interest and off the declared bin's surfaces,
+    /// ascending; never empty.
+    pub region: Vec<usize>,
+    /// Per cloud point, whether it lies on the declared bin's surfaces.
+    pub on_bin: Vec<bool>,
+}
+
+impl<'a> Scene<'a> {
+    /// Drops the declared bin's own surfaces (nothing to grasp there, and the bin is checked
+    /// exactly as boxes rather than as noisy points) and cuts the region of interest.
+    pub(super) fn prepare(
+        surface: &'a ObjectSurface,
+        gripper: &'a Gripper,
+        request: &'a PlanRequest,
+    ) -> Result<Self, PlanError> {
+        let points = surface.cloud().points();
+        let on_bin: Vec<bool> = match &request.bin {
+            Some(b) => points.iter().map(|p| near_bin_surface(b, p)).collect(),
+            None => vec![false; points.len()],
+        };
+        let region: Vec<usize> = (0..points.len())
+            .filter(|&i| {
+                !on_bin[i]
+                    && request
+                        .region
+                        .as_ref()
+                        .is_none_or(|r| r.contains(&points[i]))
+            })
+            .collect();
+        if region.is_empty() {
+            return Err(PlanError::EmptyRegion);
+        }
+        Ok(Self {
+            surface,
+            gripper,
+            request,
+            region,
+            on_bin,
+        })
+    }
+}
+
+/// Points within 4 mm of the declared bin's floor or walls (inside the bin).
+fn near_bin_surface(bin: &BinSpec, p: &nalgebra::Point3<f32>) -> bool {
+    const MARGIN_M: Real = 0.004;
+    let (x, y, z) = (Real::from(p.x), Real::from(p.y), Real::from(p.z));
+    z < bin.inner_min_m[2] + MARGIN_M
+        || x < bin.inner_min_m[0] + MARGIN_M
+        || x > bin.inner_max_m[0] - MARGIN_M
+        || y < bin.inner_min_m[1] + MARGIN_M
+        || y > bin.inner_max_m[1] - MARGIN_M
+}
+
+/// One ISF start an explorer proposes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Proposal {
+    /// Where ISF starts.
+    pub start: IsfStart,
+    /// The arm or region it came from; reported back with its outcome and on its grasp.
+    pub arm: usize,
+    /// The explorer that proposed it, e.g. `"bandit"`; reported on its grasp.
+    pub source: &'static str,
+}
+
+/// What became of one ISF run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// ISF found no usable fit (no surface, poor fit, a part wider than the jaw).
+    FitFailed,
+    /// The fit collides along the pick, even backed off.
+    Collision {
+        /// Whether it hit the declared bin (otherwise cloud points).
+        bin: bool,
+    },
+    /// Outside the approach cone, the workspace or the robot's reach.
+    Unreachable,
+    /// A grasp.
+    Accepted(Box<Grasp>),
+}
+
+/// What an explorer is told of one of its proposals.
+#[derive(Debug, Clone, Copy)]
+pub struct Feedback<'a> {
+    /// What became of the run.
+    pub outcome: &'a Outcome,
+    /// For an accepted grasp: whether it is the same grasp as one already found.
+    pub duplicate: bool,
+    /// The run's regret ([`Regret::of`]).
+    pub regret: Real,
+}
+
+/// Regret of a run's outcome, in `[0, 1]`, lower is better (the bandit's loss).
+#[derive(Debug, Clone, Copy)]
+pub struct Regret;
+
+// The order the bandit relies on: a failure costs more than a collision, a collision more than
+// a duplicate, a duplicate more than a reach failure, and that more than any new grasp.
+const _: () = assert!(
+    Regret::FIT_FAILED > Regret::COLLISION
+        && Regret::COLLISION > Regret::DUPLICATE
+        && Regret::DUPLICATE > Regret::UNREACHABLE
+        && Regret::UNREACHABLE > Regret::NEW_GRASP_PER_SCORE
+);
+
+impl Regret {
+    /// ISF found no usable fit.
+    pub const FIT_FAILED: Real = 1.0;
+    /// The fit collides.
+    pub const COLLISION: Real = 0.8;
+    /// A grasp already found: it adds nothing, so an arm that keeps finding the same grasp
+    /// yields to the others.
+    pub const DUPLICATE: Real = 0.7;
+    /// Out of reach.
+    pub const UNREACHABLE: Real = 0.6;
+    /// A new grasp's regret is this times `1 − score`.
+    pub const NEW_GRASP_PER_SCORE: Real = 0.5;
+
+    /// The regret of `outcome`; `duplicate` says whether an accepted grasp was one already
+    /// found.
+    #[must_use]
+    pub fn of(outcome: &Outcome, duplicate: bool) -> Real {
+        match outcome {
+            Outcome::FitFailed => Self::FIT_FAILED,
+            Outcome::Collision { .. } => Self::COLLISION,
+            Outcome::Unreachable => Self::UNREACHABLE,
+            Outcome::Accepted(_) if duplicate => Self::DUPLICATE,
+            Outcome::Accepted(g) => Self::NEW_GRASP_PER_SCORE * (1.0 - g.score),
+        }
+    }
+}
+
+/// Where ISF starts: proposes starts, learns from their outcomes.
+pub trait Explorer {
+    /// Appends up to `count` starts to `out`. `accepted` holds the distinct grasps found so
+    /// far (to steer away from them). Appending none ends planning
+    /// ([`super::PlanStop::Exhausted`]).
+    fn propose(
+        &mut self,
+        scene: &Scene<'_>,
+        accepted: &[Grasp],
+        count: usize,
+        out: &mut Vec<Proposal>,
+    );
+
+    /// Told once per proposal, in proposal order, after the whole batch was evaluated.
+    fn record(&mut self, proposal: &Proposal, feedback: &Feedback<'_>);
+}
+
+/// The baseline explorer (Fan et al., Sec. III-A): the region of interest split into `K`
+/// clusters by k-means, each cluster an arm of a bandit.
+///
+/// A pull of arm `k` starts ISF at the cluster's medoid (first pull) or at a random member
+/// point (later pulls; up to [`Bandit::ANCHOR_TRIES`] draws for one not over a grasp already
+/// found). The start: the approach tilted at random within half the cone; the jaw across the
+/// local part (perpendicular to the main axis of the points within
+/// [`Bandit::LOCAL_AXIS_RADIUS_M`], jittered by up to [`Bandit::ALIGNED_JITTER_RAD`]) on
+/// [`Bandit::ALIGNED_FRACTION`] of the starts, at a random roll otherwise; the TCP half the
+/// reference width below the surface point; the jaw open. The next arm minimises the lower
+/// confidence bound `mean_regret_k − c·√(2·ln(n + 1) / n_k)` (`c` =
+/// [`Bandit::EXPLORATION`], unvisited arms first): arms with low [`Regret`] are pulled more,
+/// a high-regret arm's weight falls, and the bound keeps exploring. Within a batch, arms
+/// already chosen count as pulls of average outcome, which keeps a batch spread.
+#[derive(Debug, Clone)]
+pub struct Bandit {
+    rng: ChaCha8Rng,
+    arms: Vec<Arm>,
+}
+
+#[derive(Debug, Clone, Default)]
+struct Arm {
+    /// Cloud indices of the cluster's (thinned) members.
+    members: Vec<usize>,
+    /// The member nearest the cluster's centre.
+    medoid: usize,
+    pulls: usize,
+    regret_sum: Real,
+}
+
+impl Bandit {
+    /// The exploration weight `c` of the lower confidence bound.
+    pub const EXPLORATION: Real = 0.3;
+    /// Draws of a later pull's anchor before it settles for a point over a known grasp.
+    pub const ANCHOR_TRIES: usize = 4;
+    /// k-means runs on at most about this many points of the region (every `n`-th point).
+    pub const CLUSTERING_POINTS: usize = 4000;
+    /// Lloyd iterations of k-means.
+    pub const CLUSTERING_ITERATIONS: usize = 30;
+    /// Radius of the neighbourhood whose main axis the jaw is put across, metres.
+    pub const LOCAL_AXIS_RADIUS_M: f32 = 0.015;
+    /// Fraction of starts with the jaw across the local main axis (the rest at random roll).
+    pub const ALIGNED_FRACTION: f64 = 0.75;
+    /// Jitter of an aligned jaw about the approach, radians either way.
+    pub const ALIGNED_JITTER_RAD: Real = 10.0 * std::f64::consts::PI / 180.0;
+
+    /// Clusters the scene's region of interest; randomness from the request's seed.
+    #[must_use]
+    pub fn new(scene: &Scene<'_>) -> Self {
+        let points = scene.surface.cloud().points();
+        let mut rng = ChaCha8Rng::seed_from_u64(scene.request.seed);
+        let stride = scene.region.len().div_ceil(Self::CLUSTERING_POINTS).max(1);
+        let thinned: Vec<usize> = scene.region.iter().copied().step_by(stride).collect();
+        let thinned_points: Vec<nalgebra::Point3<f32>> =
+            thinned.iter().map(|&i| points[i]).collect();
+        let clusters = kmeans(
+            &thinned_points,
+            scene.request.clusters,
+            Self::CLUSTERING_ITERATIONS,
+            &mut rng,
+        );
+        let mut arms: Vec<Arm> = vec![Arm::default(); clusters.centres.len()];
+        for (k, &label) in clusters.labels.iter().enumerate() {
+            arms[label].members.push(thinned[k]);
+        }
+        for (arm, c) in arms.iter_mut().zip(&clusters.centres) {
+            let dist2 = |i: usize| (points[i].cast::<f64>() - c).norm_squared();
+            arm.medoid = arm
+                .members
+                .iter()
+                .copied()
+                .min_by(|&a, &b| dist2(a).total_cmp(&dist2(b)))
+                .unwrap_or(thinned[0]);
+        }
+        Self { rng, arms }
+    }
+
+    /// The start of a pull at `anchor`, as the type's docs say. (The paper samples the
+    /// orientation at random; aligning the jaw with the local geometry saves most of the runs
+    /// that would close the jaw along an elongated part.)
+    fn start_pose(&mut self, scene: &Scene<'_>, anchor: usize) -> IsfStart {
+        let (request, rng) = (scene.request, &mut self.rng);
+        let anchor_point = scene.surface.cloud().points()[anchor];
+        let local_axis = local_major_axis(scene, &anchor_point);
+        let dir = request.approach.direction;
+        let tilt = rng.random_range(0.0..=0.5 * request.approach.max_tilt_rad);
+        let azimuth = rng.random_range(0.0..std::f64::consts::TAU);
+        let ortho = any_perpendicular(&dir);
+        let tilt_axis =
+            Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(dir), azimuth) * ortho;
+        let approach =
+            Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(tilt_axis), tilt) * dir;
+        let aligned = rng.random_bool(Self::ALIGNED_FRACTION);
+        let jitter = rng.random_range(-Self::ALIGNED_JITTER_RAD..=Self::ALIGNED_JITTER_RAD);
+        let roll = rng.random_range(0.0..std::f64::consts::PI);
+        let across = local_axis
+            .filter(|_| aligned)
+            .and_then(|axis| approach.cross(&axis).try_normalize(1e-6))
+            .map(|jaw| {
+                Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), jitter) * jaw
+            });
+        let jaw = across.unwrap_or_else(|| {
+            Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), roll)
+                * any_perpendicular(&approach)
+        });
+        let g = scene.gripper;
+        let tcp = anchor_point.cast::<f64>() + approach * (0.5 * g.d0_m());
+        start_at(g, tcp, approach, jaw, g.d_max_m())
+    }
+
+    /// A random member of `arm`, preferring one that is not over a grasp already found: up
+    /// to [`Bandit::ANCHOR_TRIES`] draws, keeping the first more than the same-grasp distance
+    /// from every accepted TCP across that grasp's approach (a start there would most likely
+    /// converge onto the same grasp again).
+    fn fresh_anchor(&mut self, scene: &Scene<'_>, arm: usize, accepted: &[Grasp]) -> usize {
+        let points = scene.surface.cloud().points();
+        let members = &self.arms[arm].members;
+        let mut pick = members[self.rng.random_range(0..members.len())];
+        for _ in 1..Self::ANCHOR_TRIES {
+            let p = points[pick].cast::<Real>();
+            let covered = accepted.iter().any(|g| {
+                let d = p - Point3::from(g.scene_from_tool.translation.vector);
+                (d - g.approach * d.dot(&g.approach)).norm() < SameGrasp::DISTANCE_M
+            });
+            if !covered {
+                break;
+            }
+            pick = members[self.rng.random_range(0..members.len())];
+        }
+        pick
+    }
+}
+
+impl Explorer for Bandit {
+    fn propose(
+        &mut self,
+        scene: &Scene<'_>,
+        accepted: &[Grasp],
+        count: usize,
+        out: &mut Vec<Proposal>,
+    ) {
+        let mut virtual_pulls = vec![0usize; self.arms.len()];
+        for _ in 0..count {
+            let k = choose_arm(&self.arms, &virtual_pulls);
+            let anchor = if self.arms[k].pulls + virtual_pulls[k] == 0 {
+                self.arms[k].medoid
+            } else {
+                self.fresh_anchor(scene, k, accepted)
+            };
+            virtual_pulls[k] += 1;
+            out.push(Proposal {
+                start: self.start_pose(scene, anchor),
+                arm: k,
+                source: "bandit",
+            });
+        }
+    }
+
+    fn record(&mut self, proposal: &Proposal, feedback: &Feedback<'_>) {
+        let arm = &mut self.arms[proposal.arm];
+        arm.pulls += 1;
+        arm.regret_sum += feedback.regret;
+    }
+}
+
+/// The arm with the lowest lower confidence bound on its mean regret; unvisited arms first.
+/// `virtual_pulls[k]` counts arm `k`'s pulls in the batch being proposed: outcomes not yet
+/// known, counted at the arm's mean (or a neutral 0.5 if it has none).
+fn choose_arm(arms: &[Arm], virtual_pulls: &[usize]) -> usize {
+    let total: usize =
+        arms.iter().map(|a| a.pulls).sum::<usize>() + virtual_pulls.iter().sum::<usize>();
+    let mut best = (0, Real::INFINITY);
+    for (k, a) in arms.iter().enumerate() {
+        let n = a.pulls + virtual_pulls[k];
+        let bound = if n == 0 {
+            Real::NEG_INFINITY
+        } else {
+            let mean = if a.pulls == 0 {
+                0.5
+            } else {
+                a.regret_sum / a.pulls as Real
+            };
+            mean - Bandit::EXPLORATION * (2.0 * ((total + 1) as Real).ln() / n as Real).sqrt()
+        };
+        if bound < best.1 {
+            best = (k, bound);
+        }
+    }
+    best.0
+}
+
+/// An ISF start with the TCP at `tcp`, the gripper's approach axis along `approach` and its
+/// jaw axis along the part of `jaw` perpendicular to it (both scene frame), the jaw at
+/// `width_m`. The tool's own axes come from the gripper, so a spec that names other axes
+/// gets the same start, turned.
+#[must_use]
+pub fn start_at(
+    gripper: &Gripper,
+    tcp: Point3,
+    approach: Vector3,
+    jaw: Vector3,
+    width_m: Real,
+) -> IsfStart {
+    let frame = pose_from_axes(tcp, approach, jaw)
+        .unwrap_or_else(|| Pose::translation(tcp.x, tcp.y, tcp.z));
+    let tool_axes = pose_from_axes(
+        Point3::origin(),
+        gripper.approach_axis(),
+        gripper.jaw_axis(),
+    )
+    .unwrap_or_else(Pose::identity);
+    IsfStart {
+        scene_from_tool: frame * tool_axes.inverse(),
+        width_m,
+    }
+}
+
+/// The main axis (largest spread) of the non-bin points within
+/// [`Bandit::LOCAL_AXIS_RADIUS_M`] of `anchor`.
+fn local_major_axis(scene: &Scene<'_>, anchor: &nalgebra::Point3<f32>) -> Option<Vector3> {
+    let points = scene.surface.cloud().points();
+    let near: Vec<Vector3> = scene
+        .surface
+        .index()
+        .within(anchor, Bandit::LOCAL_AXIS_RADIUS_M)
+        .into_iter()
+        .filter(|&i| !scene.on_bin[i])
+        .map(|i| points[i].coords.cast::<f64>())
+        .collect();
+    if near.len() < 10 {
+        return None;
+    }
+    let mean = near.iter().sum::<Vector3>() / near.len() as Real;
+    let cov = near
+        .iter()
+        .fold(nalgebra::Matrix3::<Real>::zeros(), |acc, p| {
+            acc + (p - mean) * (p - mean).transpose()
+        });
+    let eig = nalgebra::SymmetricEigen::new(cov);
+    let imax = eig.eigenvalues.imax();
+    Some(eig.eigenvectors.column(imax).into_owned())
+}
+
+fn any_perpendicular(v: &Vector3) -> Vector3 {
+    let other = if v.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    v.cross(&other).normalize()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn arm(pulls: usize, regret_sum: Real) -> Arm {
+        Arm {
+            pulls,
+            regret_sum,
+            ..Arm::default()
+        }
+    }
+
+    #[test]
+    fn unvisited_arms_come_first() {
+        let arms = [arm(3, 0.3), arm(0, 0.0), arm(1, 0.9)];
+        assert_eq!(choose_arm(&arms, &[0, 0, 0]), 1);
+        // Once pulled in this batch, an arm is no longer unvisited.
+        assert_ne!(choose_arm(&arms, &[0, 1, 0]), 1);
+    }
+
+    #[test]
+    fn low_regret_arms_are_preferred_at_equal_pulls() {
+        let arms = [arm(10, 9.0), arm(10, 1.0), arm(10, 5.0)];
+        assert_eq!(choose_arm(&arms, &[0, 0, 0]), 1);
+    }
+
+    #[test]
+    fn the_bound_keeps_exploring_a_rarely_pulled_arm() {
+        // Arm 0: mean 0.3 over 100 pulls; arm 1: mean 0.5 over 2 pulls. The bonus of the
+        // rarely pulled arm outweighs its worse mean.
+        let arms = [arm(100, 30.0), arm(2, 1.0)];
+        assert_eq!(choose_arm(&arms, &[0, 0]), 1);
+        // With as many pulls, the better mean wins.
+        let arms = [arm(100, 30.0), arm(100, 50.0)];
+        assert_eq!(choose_arm(&arms, &[0, 0]), 0);
+    }
+
+    #[test]
+    fn virtual_pulls_spread_a_batch() {
+        // Equal arms: each virtual pull lowers that arm's exploration bonus, so a batch of
+        // three pulls visits all three.
+        let arms = [arm(5, 2.5), arm(5, 2.5), arm(5, 2.5)];
+        let mut virtual_pulls = [0usize; 3];
+        for _ in 0..3 {
+            let k = choose_arm(&arms, &virtual_pulls);
+            virtual_pulls[k] += 1;
+        }
+        assert_eq!(virtual_pulls, [1, 1, 1]);
+    }
+}
