@@ -14,6 +14,9 @@ pub enum CloudError {
     /// The cloud has no points.
     #[error("the point cloud is empty")]
     Empty,
+    /// Work on the cloud was stopped before it finished.
+    #[error("stopped before the cloud was prepared: {0:?}")]
+    Stopped(crate::cancel::Stopped),
     /// A point has a NaN or infinite coordinate.
     #[error("point {index} is not finite: ({x}, {y}, {z})")]
     NonFinitePoint {
@@ -88,6 +91,28 @@ pub struct PointCloud {
     points: Vec<Point3<f32>>,
     normals: Option<Vec<Vector3<f32>>>,
 }
+
+/// Most neighbours a normal may be estimated from: beyond this PCA gains nothing on a sensor
+/// cloud, and the cost grows with `k` per point.
+pub const MAX_NORMAL_NEIGHBOURS: usize = 64;
+
+/// The rule on the neighbour count of normal estimation: 3 (a plane needs them) to
+/// [`MAX_NORMAL_NEIGHBOURS`].
+pub fn check_normal_neighbours(k: usize) -> Result<(), CloudError> {
+    if (3..=MAX_NORMAL_NEIGHBOURS).contains(&k) {
+        Ok(())
+    } else {
+        Err(CloudError::InvalidParameter {
+            name: "k",
+            value: k as f64,
+            why: "PCA needs 3 to 64 neighbours (MAX_NORMAL_NEIGHBOURS)",
+        })
+    }
+}
+
+/// Points per chunk of normal estimation between cancellation checks (about a millisecond of
+/// work at the largest `k`).
+pub const NORMALS_CHUNK: usize = 4096;
 
 /// [`crate::math::UNIT_LENGTH_TOLERANCE`] at the stored precision.
 const UNIT_TOLERANCE: f32 = crate::math::UNIT_LENGTH_TOLERANCE as f32;
@@ -230,38 +255,48 @@ impl PointCloud {
             return Err(CloudError::Empty);
         }
         let index = PointIndex::build(&self.points);
-        self.estimate_normals_with(&index, k, viewpoint)
+        self.estimate_normals_with(&index, k, viewpoint, &crate::cancel::Cancel::new())
     }
 
     /// [`Self::estimate_normals`] with a KD-tree the caller already built over these points
     /// (so that indexing a cloud for planning builds its tree once).
+    ///
+    /// `cancel` is checked before each chunk of [`NORMALS_CHUNK`] points: a stopped
+    /// estimation leaves the cloud without normals and returns [`CloudError::Stopped`].
     pub fn estimate_normals_with(
         &mut self,
         index: &PointIndex,
         k: usize,
         viewpoint: Point3<f32>,
+        cancel: &crate::cancel::Cancel,
     ) -> Result<(), CloudError> {
         if self.is_empty() {
             return Err(CloudError::Empty);
         }
-        if k < 3 {
-            return Err(CloudError::InvalidParameter {
-                name: "k",
-                value: k as f64,
-                why: "PCA needs at least 3 neighbours",
-            });
-        }
+        check_normal_neighbours(k)?;
         let k = k.min(self.len());
-        let normals = self
+        let chunks: Vec<Result<Vec<Vector3<f32>>, CloudError>> = self
             .points
-            .par_iter()
-            .map(|p| {
-                let neighbours = index.nearest_n(p, k);
-                let n = pca_normal(neighbours.iter().map(|&i| &self.points[i]));
-                let to_view = viewpoint - p;
-                if n.dot(&to_view) < 0.0 { -n } else { n }
+            .par_chunks(NORMALS_CHUNK)
+            .map(|chunk| {
+                if let Some(why) = cancel.check() {
+                    return Err(CloudError::Stopped(why));
+                }
+                Ok(chunk
+                    .iter()
+                    .map(|p| {
+                        let neighbours = index.nearest_n(p, k);
+                        let n = pca_normal(neighbours.iter().map(|&i| &self.points[i]));
+                        let to_view = viewpoint - p;
+                        if n.dot(&to_view) < 0.0 { -n } else { n }
+                    })
+                    .collect())
             })
             .collect();
+        let mut normals = Vec::with_capacity(self.len());
+        for chunk in chunks {
+            normals.extend(chunk?);
+        }
         self.normals = Some(normals);
         Ok(())
     }

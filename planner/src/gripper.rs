@@ -25,8 +25,18 @@ use crate::math::{Point3, Real, Rotation, UNIT_LENGTH_TOLERANCE, Vector3, unit_v
 
 /// Deepest pyramid a gripper precomputes (ISF's `L` may not exceed it).
 pub const MAX_PYRAMID_LEVELS: usize = 8;
-/// Most contact-surface points a gripper may carry in all (bounds every ISF run's cost).
+/// Most contact-surface points a gripper may carry in all (bounds every ISF run's cost). It
+/// is checked on the spec, from the counts a mesh's spacing implies, before anything is
+/// sampled.
 pub const MAX_SURFACE_POINTS: usize = 20_000;
+/// Most fingers a gripper may have.
+pub const MAX_FINGERS: usize = 16;
+/// Most collision bodies (palm and fingers together).
+pub const MAX_BODIES: usize = 64;
+/// Most points of one hull body (its convex hull is computed at validation).
+pub const MAX_HULL_POINTS: usize = 1024;
+/// Most triangles of one finger's surface mesh.
+pub const MAX_MESH_TRIANGLES: usize = 20_000;
 
 /// Why a gripper spec was rejected. Every variant names the field at fault.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -128,6 +138,16 @@ pub enum GripperError {
         field: String,
         /// What is wrong.
         why: String,
+    },
+    /// A list in the spec is longer than its limit.
+    #[error("{field} has {count} entries; at most {max} are allowed")]
+    TooLarge {
+        /// The list.
+        field: String,
+        /// Its length.
+        count: usize,
+        /// The limit.
+        max: usize,
     },
     /// The surfaces hold more points than an ISF run may carry.
     #[error("the contact surfaces hold {points} points; at most {max} are allowed")]
@@ -323,6 +343,7 @@ impl Gripper {
                 d_max_m: spec.d_max_m,
             });
         }
+        check_sizes(&spec)?;
         let jaw = unit("jaw_axis", spec.jaw_axis)?;
         let approach = unit("approach_axis", spec.approach_axis)?;
         let dot = jaw.dot(&approach);
@@ -621,6 +642,102 @@ fn finger_surface(j: usize, s: &SurfaceSpec) -> Result<(Vec<Point3>, Vec<Vector3
     }
 }
 
+/// Points the barycentric grid of a triangle with longest edge `longest_m` holds at
+/// `spacing_m`, in floating point (no overflow whatever the spacing).
+fn triangle_cells(longest_m: Real, spacing_m: Real) -> Real {
+    let steps = (longest_m / spacing_m).ceil().max(1.0);
+    steps * (steps + 1.0) / 2.0
+}
+
+fn saturating_count(n: Real) -> usize {
+    if n >= usize::MAX as Real {
+        usize::MAX
+    } else {
+        n as usize
+    }
+}
+
+/// The size limits, checked on the spec before anything is allocated from it: fingers,
+/// bodies, hull points, mesh triangles, and the contact points the surfaces will hold (a
+/// mesh's from its spacing). Malformed values pass here and are named by the checks that
+/// follow.
+fn check_sizes(spec: &GripperSpec) -> Result<(), GripperError> {
+    let too_many =
+        |field: String, count: usize, max: usize| GripperError::TooLarge { field, count, max };
+    if spec.fingers.len() > MAX_FINGERS {
+        return Err(too_many("fingers".into(), spec.fingers.len(), MAX_FINGERS));
+    }
+    let bodies = spec.palm.len()
+        + spec
+            .fingers
+            .iter()
+            .map(|f| f.collision.len())
+            .sum::<usize>();
+    if bodies > MAX_BODIES {
+        return Err(too_many(
+            "palm and fingers[].collision".into(),
+            bodies,
+            MAX_BODIES,
+        ));
+    }
+    let hulls = spec
+        .palm
+        .iter()
+        .enumerate()
+        .map(|(i, b)| (format!("palm[{i}]"), b))
+        .chain(spec.fingers.iter().enumerate().flat_map(|(j, f)| {
+            f.collision
+                .iter()
+                .enumerate()
+                .map(move |(i, b)| (format!("fingers[{j}].collision[{i}]"), b))
+        }));
+    for (field, b) in hulls {
+        if let BodySpec::Hull { points_m } = b
+            && points_m.len() > MAX_HULL_POINTS
+        {
+            return Err(too_many(
+                format!("{field}.points_m"),
+                points_m.len(),
+                MAX_HULL_POINTS,
+            ));
+        }
+    }
+    let mut total = 0.0;
+    for (j, f) in spec.fingers.iter().enumerate() {
+        total += f.surface.points_m.len() as Real;
+        let Some(mesh) = &f.surface.mesh else {
+            continue;
+        };
+        if mesh.triangles.len() > MAX_MESH_TRIANGLES {
+            return Err(too_many(
+                format!("fingers[{j}].surface.mesh.triangles"),
+                mesh.triangles.len(),
+                MAX_MESH_TRIANGLES,
+            ));
+        }
+        if !(mesh.spacing_m.is_finite() && mesh.spacing_m > 0.0) {
+            continue;
+        }
+        for tri in &mesh.triangles {
+            let corner = |k: usize| mesh.vertices_m.get(tri[k]).map(|v| Vector3::from(*v));
+            let (Some(a), Some(b), Some(c)) = (corner(0), corner(1), corner(2)) else {
+                continue;
+            };
+            let longest = (b - a).norm().max((c - b).norm()).max((a - c).norm());
+            if longest.is_finite() {
+                total += triangle_cells(longest, mesh.spacing_m);
+            }
+        }
+    }
+    if total > MAX_SURFACE_POINTS as Real {
+        return Err(GripperError::TooManyPoints {
+            points: saturating_count(total),
+            max: MAX_SURFACE_POINTS,
+        });
+    }
+    Ok(())
+}
+
 /// Samples each triangle on a barycentric grid fine enough for `spacing_m`.
 fn sample_mesh(j: usize, mesh: &MeshSpec) -> Result<(Vec<Point3>, Vec<Vector3>), GripperError> {
     let bad = |why: String| GripperError::BadMesh { finger: j, why };
@@ -657,13 +774,15 @@ fn sample_mesh(j: usize, mesh: &MeshSpec) -> Result<(Vec<Point3>, Vec<Vector3>),
             return Err(bad(format!("triangle {t} has zero area")));
         };
         let longest = (b - a).norm().max((c - b).norm()).max((a - c).norm());
-        let steps = ((longest / mesh.spacing_m).ceil() as usize).max(1);
-        if points.len() + steps * steps > MAX_SURFACE_POINTS {
+        // `check_sizes` bounded the total already; this keeps the arithmetic safe on its own.
+        let cells = triangle_cells(longest, mesh.spacing_m);
+        if points.len() as Real + cells > MAX_SURFACE_POINTS as Real {
             return Err(GripperError::TooManyPoints {
-                points: points.len() + steps * steps,
+                points: saturating_count(points.len() as Real + cells),
                 max: MAX_SURFACE_POINTS,
             });
         }
+        let steps = ((longest / mesh.spacing_m).ceil() as usize).max(1);
         // Cell centres of a barycentric grid with `steps` divisions per edge.
         for u in 0..steps {
             for v in 0..steps - u {

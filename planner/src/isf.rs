@@ -38,18 +38,23 @@ impl ObjectSurface {
     }
 
     /// Indexes a cloud, estimating its normals first if it has none (see
-    /// [`PointCloud::estimate_normals`]); the KD-tree is built once and serves both.
+    /// [`PointCloud::estimate_normals`]); the KD-tree is built once and serves both. `cancel`
+    /// is checked after the tree is built and during the estimation.
     pub fn with_normals_estimated(
         mut cloud: PointCloud,
         k: usize,
         viewpoint: nalgebra::Point3<f32>,
+        cancel: &crate::cancel::Cancel,
     ) -> Result<Self, CloudError> {
         if cloud.is_empty() {
             return Err(CloudError::Empty);
         }
         let index = PointIndex::build(cloud.points());
+        if let Some(why) = cancel.check() {
+            return Err(CloudError::Stopped(why));
+        }
         if cloud.normals().is_none() {
-            cloud.estimate_normals_with(&index, k, viewpoint)?;
+            cloud.estimate_normals_with(&index, k, viewpoint, cancel)?;
         }
         Ok(Self { cloud, index })
     }

@@ -5,6 +5,7 @@
 //! This crate is pure computation. It must never depend on tonic, tokio, prometheus or any
 //! other network, runtime or device crate: the server, client and robot agent wrap it.
 
+pub mod cancel;
 pub mod catalogue;
 pub mod cloud;
 pub mod collision;
@@ -18,6 +19,7 @@ pub mod reach;
 pub mod render;
 pub mod synthetic;
 
+pub use cancel::{Cancel, Stopped};
 pub use cloud::{Aabb, CloudError, PointCloud};
 pub use collision::BinSpec;
 pub use gripper::{Gripper, GripperError, GripperSpec};

@@ -187,3 +187,81 @@ fn unknown_fields_and_bad_toml_are_errors() {
         Err(GripperError::Parse(_))
     ));
 }
+
+/// A mesh pad on finger 1 of the default gripper, facing −x at x = +10 mm.
+fn pad(spacing_m: f64) -> MeshSpec {
+    MeshSpec {
+        vertices_m: vec![
+            [0.01, -0.008, -0.008],
+            [0.01, 0.008, -0.008],
+            [0.01, 0.008, 0.008],
+            [0.01, -0.008, 0.008],
+        ],
+        triangles: vec![[0, 2, 1], [0, 3, 2]],
+        spacing_m,
+    }
+}
+
+/// Regression: a mesh spacing of 1e-300 made the per-triangle step count wrap, the point
+/// limit passed, and sampling ran the process out of memory. The count is now computed
+/// from the spec, in floating point, before anything is sampled.
+#[test]
+fn a_vanishing_mesh_spacing_is_refused_before_sampling() {
+    for spacing_m in [1e-300, 1e-9, 1e-5] {
+        let mut spec = default_spec();
+        spec.fingers[1].surface = SurfaceSpec {
+            mesh: Some(pad(spacing_m)),
+            ..SurfaceSpec::default()
+        };
+        let started = std::time::Instant::now();
+        let err = Gripper::new(spec).expect_err("accepted");
+        assert!(
+            matches!(err, GripperError::TooManyPoints { .. }),
+            "{spacing_m}: {err}"
+        );
+        // Sampling even 1e-5 m would take seconds and gigabytes; the refusal takes neither.
+        assert!(
+            started.elapsed().as_secs_f64() < 1.0,
+            "{:?}",
+            started.elapsed()
+        );
+    }
+}
+
+/// Regression: 2000 fingers of modest meshes reached 1.5 GB before the total was checked.
+#[test]
+fn list_sizes_are_bounded_before_anything_is_allocated() {
+    let mut many_fingers = default_spec();
+    let finger = many_fingers.fingers[1].clone();
+    many_fingers.fingers = vec![finger; 2000];
+    let err = Gripper::new(many_fingers).expect_err("2000 fingers accepted");
+    assert!(err.to_string().starts_with("fingers has 2000"), "{err}");
+
+    let mut big_hull = default_spec();
+    big_hull.palm = vec![BodySpec::Hull {
+        points_m: (0..100_000)
+            .map(|i| {
+                let t = f64::from(i) * 0.001;
+                [
+                    t.cos() * 0.02,
+                    t.sin() * 0.02,
+                    -0.03 - (t * 7.0).sin() * 0.01,
+                ]
+            })
+            .collect(),
+    }];
+    let err = Gripper::new(big_hull).expect_err("a 100k-point hull accepted");
+    assert!(err.to_string().contains("palm[0].points_m"), "{err}");
+
+    // Many fingers each under the limit, together over it: refused from the spec's counts.
+    let mut spread = default_spec();
+    let mut finger = spread.fingers[1].clone();
+    finger.surface = SurfaceSpec {
+        mesh: Some(pad(0.0002)),
+        ..SurfaceSpec::default()
+    };
+    spread.fingers = vec![finger; 8];
+    spread.fingers[0].coupling = -0.5;
+    let err = Gripper::new(spread).expect_err("8 fingers of 6k points accepted");
+    assert!(matches!(err, GripperError::TooManyPoints { .. }), "{err}");
+}

@@ -287,13 +287,27 @@ fn normals_estimated_on_the_index_match_a_separate_estimate() {
     let viewpoint = Point3::new(0.0, 0.0, 1.0);
     let mut separate = bare.clone();
     separate.estimate_normals(10, viewpoint).unwrap();
-    let surface = ObjectSurface::with_normals_estimated(bare, 10, viewpoint).unwrap();
+    let surface =
+        ObjectSurface::with_normals_estimated(bare, 10, viewpoint, &grasp_planner::Cancel::new())
+            .unwrap();
     assert_eq!(surface.cloud(), &separate);
     // Normals already present are kept; an empty cloud is still an error.
-    let kept = ObjectSurface::with_normals_estimated(given.clone(), 10, viewpoint).unwrap();
+    let kept = ObjectSurface::with_normals_estimated(
+        given.clone(),
+        10,
+        viewpoint,
+        &grasp_planner::Cancel::new(),
+    )
+    .unwrap();
     assert_eq!(kept.cloud(), &given);
     assert_eq!(
-        ObjectSurface::with_normals_estimated(PointCloud::default(), 10, viewpoint).unwrap_err(),
+        ObjectSurface::with_normals_estimated(
+            PointCloud::default(),
+            10,
+            viewpoint,
+            &grasp_planner::Cancel::new()
+        )
+        .unwrap_err(),
         CloudError::Empty
     );
 }

@@ -537,10 +537,16 @@ fn streaming_stops_at_max_grasps() {
             ..request()
         };
         let mut streamed = 0;
-        let result = grasp_planner::plan_streaming(&surface, &g, &r, &mut |_| {
-            streamed += 1;
-            true
-        })
+        let result = grasp_planner::plan_streaming(
+            &surface,
+            &g,
+            &r,
+            &grasp_planner::Cancel::new(),
+            &mut |_| {
+                streamed += 1;
+                true
+            },
+        )
         .unwrap();
         assert_eq!(streamed, 3, "batch {batch_size}: {:?}", result.stats);
         assert_eq!(result.grasps.len(), 3);

@@ -151,14 +151,17 @@ pub fn decode_cloud(
         * f64::from(scale);
     let normal_neighbours = match msg.normal_neighbours {
         0 => DEFAULT_NORMAL_NEIGHBOURS,
-        k if k < 3 => {
-            return Err(invalid(
-                "cloud.normal_neighbours",
-                format!("{k} is too few: PCA needs at least 3"),
-            ));
-        }
         k => k as usize,
     };
+    grasp_planner::cloud::check_normal_neighbours(normal_neighbours).map_err(|_| {
+        invalid(
+            "cloud.normal_neighbours",
+            format!(
+                "{normal_neighbours} is not in [3, {}]",
+                grasp_planner::cloud::MAX_NORMAL_NEIGHBOURS
+            ),
+        )
+    })?;
     Ok(DecodedCloud {
         cloud,
         frame_id: msg.frame_id.clone(),

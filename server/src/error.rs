@@ -30,6 +30,13 @@ pub enum ServiceError {
         /// Queue places.
         queued: usize,
     },
+    /// The call was stopped while its cloud was prepared: the client went away, or its
+    /// deadline passed.
+    #[error("{}", match .0 {
+        grasp_planner::Stopped::Cancelled => "the call was cancelled while its cloud was prepared",
+        grasp_planner::Stopped::DeadlineExceeded => "the deadline passed while the cloud was prepared (decode, normals, KD-tree)",
+    })]
+    Stopped(grasp_planner::Stopped),
     /// The server is shutting down.
     #[error("server is shutting down; retry on another replica")]
     Draining,
@@ -49,7 +56,11 @@ impl From<ServiceError> for Status {
             }
             ServiceError::Conversion(_) | ServiceError::Plan(_) => Code::InvalidArgument,
             ServiceError::UnknownGripper { .. } => Code::NotFound,
-            ServiceError::DeadlinePassed => Code::DeadlineExceeded,
+            ServiceError::DeadlinePassed
+            | ServiceError::Stopped(grasp_planner::Stopped::DeadlineExceeded) => {
+                Code::DeadlineExceeded
+            }
+            ServiceError::Stopped(grasp_planner::Stopped::Cancelled) => Code::Cancelled,
             ServiceError::Overloaded { .. } => Code::ResourceExhausted,
             ServiceError::Draining => Code::Unavailable,
             ServiceError::Internal(_) => Code::Internal,

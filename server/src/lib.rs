@@ -83,6 +83,7 @@ pub async fn run(
     // Shutdown, step by step: announce `NOT_SERVING`, keep serving for the drain delay, then
     // stop accepting and let in-flight calls finish within the grace period.
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let (closing_tx, closing_rx) = tokio::sync::watch::channel(false);
     let drain = {
         let shared = shared.clone();
         let health = health.clone();
@@ -101,6 +102,8 @@ pub async fn run(
                 .set_service_status("", ServingStatus::NotServing)
                 .await;
             tokio::time::sleep(drain_delay).await;
+            // Health watches end now: they would otherwise hold the grace period open.
+            let _ = closing_tx.send(true);
             let _ = stop_tx.send(());
         }
     };
@@ -110,7 +113,11 @@ pub async fn run(
     let serve = tonic::transport::Server::builder()
         .initial_stream_window_size(Some(grasp_proto::H2_STREAM_WINDOW_BYTES))
         .initial_connection_window_size(Some(grasp_proto::H2_CONNECTION_WINDOW_BYTES))
-        .layer(metrics::MetricsLayer::new(shared.metrics.clone()))
+        .layer(metrics::MetricsLayer::new(
+            shared.metrics.clone(),
+            closing_rx,
+            config.max_message_bytes,
+        ))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

@@ -59,9 +59,16 @@ pub struct Metrics {
     pub grasps_returned: Counter,
     /// Plans running now.
     pub plans_in_flight: Gauge,
+    /// Plans admitted and waiting for a slot.
+    pub plans_queued: Gauge,
     /// Plans refused by load shedding.
     pub plans_shed: Family<ShedLabels, Counter>,
 }
+
+/// When a call's headers arrived, stamped by [`MetricsLayer`] into the request's extensions
+/// before the body is read: deadlines count from here, so upload and decode are deducted.
+#[derive(Debug, Clone, Copy)]
+pub struct Arrival(pub Instant);
 
 impl Default for Metrics {
     fn default() -> Self {
@@ -118,12 +125,26 @@ impl Metrics {
             "Plans running now",
             plans_in_flight.clone(),
         );
+        let plans_queued = Gauge::default();
+        registry.register(
+            "grasp_plans_queued",
+            "Plans admitted and waiting for a plan slot",
+            plans_queued.clone(),
+        );
         let plans_shed = Family::<ShedLabels, Counter>::default();
         registry.register(
             "grasp_plans_shed",
             "Plans refused by load shedding",
             plans_shed.clone(),
         );
+        // Every reason from the start, so that a rate over the series exists before the first
+        // shed.
+        for reason in SHED_REASONS {
+            drop(plans_shed.get_or_create(&ShedLabels {
+                reason: (*reason).to_owned(),
+            }));
+        }
+        registry.register_collector(Box::new(ProcessCollector));
         Self {
             registry,
             handled,
@@ -133,6 +154,7 @@ impl Metrics {
             isf_runs,
             grasps_returned,
             plans_in_flight,
+            plans_queued,
             plans_shed,
         }
     }
@@ -146,7 +168,15 @@ impl Metrics {
         out
     }
 
-    /// Counts a shed plan.
+    /// The classic Prometheus text format (0.0.4), for scrapers and tools that ask for it
+    /// (`Accept: text/plain`): the `OpenMetrics` exposition with counter families named by
+    /// their `_total` samples, and without `# UNIT` and `# EOF`.
+    #[must_use]
+    pub fn encode_classic(&self) -> String {
+        openmetrics_to_classic(&self.encode())
+    }
+
+    /// Counts a shed plan; `reason` is one of [`SHED_REASONS`].
     pub fn shed(&self, reason: &str) {
         self.plans_shed
             .get_or_create(&ShedLabels {
@@ -167,6 +197,114 @@ impl Metrics {
         self.handled.get_or_create(&labels).inc();
         tracing::debug!(service = %rpc.grpc_service, method = %rpc.grpc_method, code = code_name(code), elapsed_ms = elapsed.as_secs_f64() * 1e3, "rpc finished");
     }
+}
+
+/// Why a plan may be shed: every slot and queue place taken, or the server draining.
+pub const SHED_REASONS: &[&str] = &["overloaded", "draining"];
+
+/// Rewrites an `OpenMetrics` exposition as classic Prometheus text: a counter family `x`
+/// (whose samples are `x_total`) is announced as `x_total`; `# UNIT` and `# EOF` lines go.
+fn openmetrics_to_classic(text: &str) -> String {
+    let counters: std::collections::HashSet<&str> = text
+        .lines()
+        .filter_map(|l| l.strip_prefix("# TYPE "))
+        .filter_map(|l| l.strip_suffix(" counter"))
+        .collect();
+    let mut out = String::with_capacity(text.len());
+    for line in text.lines() {
+        if line.starts_with("# UNIT ") || line == "# EOF" {
+            continue;
+        }
+        let renamed = ["# HELP ", "# TYPE "].iter().find_map(|prefix| {
+            let rest = line.strip_prefix(prefix)?;
+            let (name, tail) = rest.split_once(' ')?;
+            counters
+                .contains(name)
+                .then(|| format!("{prefix}{name}_total {tail}"))
+        });
+        out.push_str(renamed.as_deref().unwrap_or(line));
+        out.push('\n');
+    }
+    out
+}
+
+/// The standard process metrics (`process_*`), read from `/proc/self` at each scrape;
+/// nothing where `/proc` is absent.
+#[derive(Debug)]
+struct ProcessCollector;
+
+impl prometheus_client::collector::Collector for ProcessCollector {
+    fn encode(
+        &self,
+        mut encoder: prometheus_client::encoding::DescriptorEncoder,
+    ) -> Result<(), std::fmt::Error> {
+        use prometheus_client::encoding::EncodeMetric;
+        use prometheus_client::metrics::counter::ConstCounter;
+        use prometheus_client::metrics::gauge::ConstGauge;
+        let Some(p) = process_stats() else {
+            return Ok(());
+        };
+        let cpu = ConstCounter::new(p.cpu_seconds);
+        cpu.encode(encoder.encode_descriptor(
+            "process_cpu_seconds",
+            "User and system CPU time spent, seconds",
+            None,
+            cpu.metric_type(),
+        )?)?;
+        for (name, help, value) in [
+            (
+                "process_resident_memory_bytes",
+                "Resident memory size, bytes",
+                p.resident_bytes,
+            ),
+            (
+                "process_virtual_memory_bytes",
+                "Virtual memory size, bytes",
+                p.virtual_bytes,
+            ),
+            ("process_open_fds", "Open file descriptors", p.open_fds),
+            (
+                "process_start_time_seconds",
+                "Start time of the process since the Unix epoch, seconds",
+                p.start_time_s,
+            ),
+        ] {
+            let g = ConstGauge::new(value);
+            g.encode(encoder.encode_descriptor(name, help, None, g.metric_type())?)?;
+        }
+        Ok(())
+    }
+}
+
+struct ProcessStats {
+    cpu_seconds: f64,
+    resident_bytes: f64,
+    virtual_bytes: f64,
+    open_fds: f64,
+    start_time_s: f64,
+}
+
+/// `/proc/self/stat` fields 14–15 (CPU ticks), 22 (start, ticks after boot), 23 (virtual
+/// bytes), 24 (resident pages); ticks at the usual 100 Hz, pages of 4 KiB (what Linux uses
+/// on the machines this server runs on).
+fn process_stats() -> Option<ProcessStats> {
+    const TICKS_PER_S: f64 = 100.0;
+    const PAGE_BYTES: f64 = 4096.0;
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The command name may hold spaces: fields are counted after its closing parenthesis.
+    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    let field = |n: usize| fields.get(n - 3)?.parse::<f64>().ok();
+    let boot_s = std::fs::read_to_string("/proc/stat")
+        .ok()?
+        .lines()
+        .find_map(|l| l.strip_prefix("btime ")?.trim().parse::<f64>().ok())?;
+    Some(ProcessStats {
+        cpu_seconds: (field(14)? + field(15)?) / TICKS_PER_S,
+        resident_bytes: field(24)? * PAGE_BYTES,
+        virtual_bytes: field(23)?,
+        open_fds: std::fs::read_dir("/proc/self/fd").ok()?.count() as f64,
+        start_time_s: boot_s + field(22)? / TICKS_PER_S,
+    })
 }
 
 /// The canonical upper-case name of a status code.
@@ -225,17 +363,30 @@ pub fn request_timeout(headers: &http::HeaderMap) -> Option<Duration> {
 /// A deadline shorter than this cannot be met by any plan: answered `DEADLINE_EXCEEDED` at once.
 pub const MIN_DEADLINE: Duration = Duration::from_millis(1);
 
-/// The tower layer: latency histogram and status-code counter per RPC.
+/// The tower layer: latency histogram and status-code counter per RPC (abandoned calls
+/// included), the [`Arrival`] stamp, `RESOURCE_EXHAUSTED` for an oversize message, and the
+/// end of health `Watch` streams once the server closes.
 #[derive(Debug, Clone)]
 pub struct MetricsLayer {
     metrics: Arc<Metrics>,
+    closing: tokio::sync::watch::Receiver<bool>,
+    max_message_bytes: usize,
 }
 
 impl MetricsLayer {
-    /// A layer recording into `metrics`.
+    /// A layer recording into `metrics`; open health `Watch` streams end when `closing`
+    /// turns true; `max_message_bytes` is named in the oversize error.
     #[must_use]
-    pub fn new(metrics: Arc<Metrics>) -> Self {
-        Self { metrics }
+    pub fn new(
+        metrics: Arc<Metrics>,
+        closing: tokio::sync::watch::Receiver<bool>,
+        max_message_bytes: usize,
+    ) -> Self {
+        Self {
+            metrics,
+            closing,
+            max_message_bytes,
+        }
     }
 }
 
@@ -245,6 +396,8 @@ impl<S> tower::Layer<S> for MetricsLayer {
         MetricsService {
             inner,
             metrics: self.metrics.clone(),
+            closing: self.closing.clone(),
+            max_message_bytes: self.max_message_bytes,
         }
     }
 }
@@ -254,6 +407,33 @@ impl<S> tower::Layer<S> for MetricsLayer {
 pub struct MetricsService<S> {
     inner: S,
     metrics: Arc<Metrics>,
+    closing: tokio::sync::watch::Receiver<bool>,
+    max_message_bytes: usize,
+}
+
+/// The health service's long-lived stream, ended at shutdown.
+const HEALTH_WATCH_PATH: &str = "/grpc.health.v1.Health/Watch";
+
+/// Records a call whose handler future is dropped before it answered: the client went away
+/// (`CANCELLED`) or its deadline fired (`DEADLINE_EXCEEDED`).
+struct Unanswered {
+    armed: Option<(Arc<Metrics>, RpcLabels)>,
+    start: Instant,
+    timeout: Option<Duration>,
+}
+
+impl Drop for Unanswered {
+    fn drop(&mut self) {
+        if let Some((metrics, rpc)) = self.armed.take() {
+            let elapsed = self.start.elapsed();
+            let code = if self.timeout.is_some_and(|t| elapsed >= t) {
+                tonic::Code::DeadlineExceeded
+            } else {
+                tonic::Code::Cancelled
+            };
+            metrics.record(&rpc, code, elapsed);
+        }
+    }
 }
 
 type BoxFuture<T, E> = Pin<Box<dyn Future<Output = Result<T, E>> + Send>>;
@@ -275,8 +455,18 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, req: http::Request<B>) -> Self::Future {
+    fn call(&mut self, mut req: http::Request<B>) -> Self::Future {
         let start = Instant::now();
+        req.extensions_mut().insert(Arrival(start));
+        let timeout = request_timeout(req.headers());
+        let closing = (req.uri().path() == HEALTH_WATCH_PATH).then(|| {
+            let mut closing = self.closing.clone();
+            Box::pin(async move {
+                // A dropped sender also ends the stream: the server is gone.
+                let _ = closing.wait_for(|c| *c).await;
+            }) as Pin<Box<dyn Future<Output = ()> + Send>>
+        });
+        let max_message_bytes = self.max_message_bytes;
         let (grpc_service, grpc_method) =
             match req.uri().path().trim_start_matches('/').split_once('/') {
                 Some((s, m)) => (s.to_owned(), m.to_owned()),
@@ -294,7 +484,14 @@ where
         }
         let fut = self.inner.call(req);
         Box::pin(async move {
-            let res = fut.await?;
+            let mut unanswered = Unanswered {
+                armed: Some((metrics.clone(), rpc.clone())),
+                start,
+                timeout,
+            };
+            let mut res = fut.await?;
+            unanswered.armed = None;
+            oversize_is_resource_exhausted(&mut res, max_message_bytes);
             // A trailers-only reply (every error, and some empty streams) carries the status
             // in its headers; otherwise it comes in the trailers at the end of the body.
             let header_code = res
@@ -313,6 +510,9 @@ where
                 tonic::body::Body::new(RecordingBody {
                     inner: body,
                     recorder,
+                    closing,
+                    closed: false,
+                    max_message_bytes,
                 }),
             ))
         })
@@ -338,11 +538,40 @@ impl Drop for Recorder {
     }
 }
 
+/// tonic answers a message over `max_decoding_message_size` with `OUT_OF_RANGE` ("decoded
+/// message length too large"); gRPC servers use `RESOURCE_EXHAUSTED` for it, and the client
+/// needs to know which limit: rewrite that status, in the headers of a trailers-only reply or
+/// in the trailers.
+fn oversize_is_resource_exhausted<B>(res: &mut http::Response<B>, max_message_bytes: usize) {
+    rewrite_oversize(res.headers_mut(), max_message_bytes);
+}
+
+fn rewrite_oversize(headers: &mut http::HeaderMap, max_message_bytes: usize) {
+    let is_oversize = headers.get("grpc-status").map(http::HeaderValue::as_bytes) == Some(b"11")
+        && headers
+            .get("grpc-message")
+            .and_then(|m| m.to_str().ok())
+            // `grpc-message` is percent-encoded.
+            .is_some_and(|m| m.replace("%20", " ").contains("message length too large"));
+    if !is_oversize {
+        return;
+    }
+    let status = tonic::Status::resource_exhausted(format!(
+        "request message larger than this server's limit of {max_message_bytes} bytes (--max-message-bytes); send a smaller or downsampled cloud"
+    ));
+    // Encodes the status and message as the protocol wants them.
+    let _ = status.add_header(headers);
+}
+
 pin_project_lite::pin_project! {
     struct RecordingBody {
         #[pin]
         inner: tonic::body::Body,
         recorder: Recorder,
+        // Resolves when the server closes; only for health `Watch` streams.
+        closing: Option<Pin<Box<dyn Future<Output = ()> + Send>>>,
+        closed: bool,
+        max_message_bytes: usize,
     }
 }
 
@@ -355,17 +584,38 @@ impl http_body::Body for RecordingBody {
         cx: &mut Context<'_>,
     ) -> Poll<Option<Result<http_body::Frame<Self::Data>, Self::Error>>> {
         let this = self.project();
-        let frame = this.inner.poll_frame(cx);
-        if let Poll::Ready(Some(Ok(f))) = &frame
-            && let Some(code) = f.trailers_ref().and_then(|t| t.get("grpc-status"))
+        if *this.closed {
+            return Poll::Ready(None);
+        }
+        if let Some(closing) = this.closing.as_mut()
+            && closing.as_mut().poll(cx).is_ready()
         {
-            this.recorder.code = Some(tonic::Code::from_bytes(code.as_bytes()));
+            // End the stream as a closing server does, so that graceful shutdown need not
+            // wait out its grace period for a client's health watch.
+            *this.closed = true;
+            this.recorder.code = Some(tonic::Code::Unavailable);
+            let mut trailers = http::HeaderMap::new();
+            trailers.insert("grpc-status", http::HeaderValue::from_static("14"));
+            trailers.insert(
+                "grpc-message",
+                http::HeaderValue::from_static("server shutting down"),
+            );
+            return Poll::Ready(Some(Ok(http_body::Frame::trailers(trailers))));
+        }
+        let mut frame = this.inner.poll_frame(cx);
+        if let Poll::Ready(Some(Ok(f))) = &mut frame
+            && let Some(trailers) = f.trailers_mut()
+        {
+            rewrite_oversize(trailers, *this.max_message_bytes);
+            if let Some(code) = trailers.get("grpc-status") {
+                this.recorder.code = Some(tonic::Code::from_bytes(code.as_bytes()));
+            }
         }
         frame
     }
 
     fn is_end_stream(&self) -> bool {
-        self.inner.is_end_stream()
+        self.closed || self.inner.is_end_stream()
     }
 
     fn size_hint(&self) -> http_body::SizeHint {
@@ -412,5 +662,67 @@ mod tests {
             "{text}"
         );
         assert!(text.contains("grasp_isf_runs_total 3"), "{text}");
+    }
+
+    #[test]
+    fn shed_reasons_and_process_metrics_are_there_from_the_start() {
+        let text = Metrics::new().encode();
+        for reason in SHED_REASONS {
+            assert!(
+                text.contains(&format!("grasp_plans_shed_total{{reason=\"{reason}\"}} 0")),
+                "{text}"
+            );
+        }
+        assert!(text.contains("grasp_plans_queued 0"), "{text}");
+        for name in [
+            "process_cpu_seconds_total",
+            "process_resident_memory_bytes",
+            "process_open_fds",
+            "process_start_time_seconds",
+        ] {
+            assert!(text.contains(name), "{name} missing: {text}");
+        }
+    }
+
+    #[test]
+    fn the_classic_format_names_counters_by_their_samples() {
+        let m = Metrics::new();
+        m.isf_runs.inc_by(3);
+        let text = m.encode_classic();
+        assert!(
+            text.contains("# TYPE grasp_isf_runs_total counter\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("# HELP grasp_isf_runs_total ISF runs"),
+            "{text}"
+        );
+        assert!(text.contains("grasp_isf_runs_total 3\n"), "{text}");
+        assert!(
+            text.contains("# TYPE grasp_plans_in_flight gauge\n"),
+            "{text}"
+        );
+        assert!(
+            !text.contains("# EOF") && !text.contains("# UNIT"),
+            "{text}"
+        );
+        // Every sample's family is announced under its own name.
+        let families: std::collections::HashSet<&str> = text
+            .lines()
+            .filter_map(|l| l.strip_prefix("# TYPE "))
+            .filter_map(|l| l.split(' ').next())
+            .collect();
+        for sample in text.lines().filter(|l| !l.starts_with('#')) {
+            let name = sample.split(['{', ' ']).next().unwrap_or("");
+            let family_of =
+                |suffix: &str| name.strip_suffix(suffix).filter(|f| families.contains(f));
+            assert!(
+                families.contains(name)
+                    || family_of("_bucket").is_some()
+                    || family_of("_sum").is_some()
+                    || family_of("_count").is_some(),
+                "{name} has no TYPE line"
+            );
+        }
     }
 }

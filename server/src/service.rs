@@ -4,7 +4,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use grasp_planner::{Gripper, ObjectSurface, PlanRequest};
+use grasp_planner::{Cancel, CloudError, Gripper, ObjectSurface, PlanRequest};
 use grasp_proto::v1::{self, grasp_planner_server::GraspPlanner, gripper_ref::Source};
 use grasp_proto::{convert, plan};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
@@ -13,7 +13,7 @@ use tonic::{Request, Response, Status};
 use crate::catalogue::{Catalogue, DEFAULT_GRIPPER};
 use crate::config::Config;
 use crate::error::ServiceError;
-use crate::metrics::{Metrics, request_timeout};
+use crate::metrics::{Arrival, Metrics, request_timeout};
 
 /// Grasps a stream may buffer ahead of a slow client before planning waits for it.
 const STREAM_BUFFER: usize = 16;
@@ -33,6 +33,8 @@ pub struct Job {
     plan: PlanRequest,
     /// When the planner must stop: the client's deadline less the reply margin.
     stop_at: Option<Instant>,
+    /// Raised when the call goes away; carries `stop_at` for the prepare phase.
+    cancel: Arc<Cancel>,
     _slot: PlanSlot,
 }
 
@@ -50,13 +52,29 @@ impl Drop for PlanSlot {
     }
 }
 
+/// Counts a plan in the queue gauge while it waits for a slot (dropped with the future too).
+struct Queued<'a>(&'a Metrics);
+
+impl<'a> Queued<'a> {
+    fn new(metrics: &'a Metrics) -> Self {
+        metrics.plans_queued.inc();
+        Self(metrics)
+    }
+}
+
+impl Drop for Queued<'_> {
+    fn drop(&mut self) {
+        self.0.plans_queued.dec();
+    }
+}
+
 /// Tells a plan to stop when the call's future is dropped (the client went away or its
 /// deadline fired).
-struct CancelOnDrop(Arc<AtomicBool>);
+struct CancelOnDrop(Arc<Cancel>);
 
 impl Drop for CancelOnDrop {
     fn drop(&mut self) {
-        self.0.store(true, Ordering::Relaxed);
+        self.0.cancel();
     }
 }
 
@@ -135,7 +153,11 @@ impl Shared {
         &self,
         request: Request<v1::PlanGraspsRequest>,
     ) -> Result<Job, ServiceError> {
-        let received = Instant::now();
+        // The deadline counts from the headers' arrival, before the body was read.
+        let received = request
+            .extensions()
+            .get::<Arrival>()
+            .map_or_else(Instant::now, |a| a.0);
         let timeout = request_timeout(request.metadata().as_ref());
         let request = request.into_inner();
         let gripper = self.resolve_gripper("gripper", request.gripper.as_ref())?;
@@ -156,12 +178,14 @@ impl Shared {
         };
         // Waiting is bounded by the queue length above and by the client's deadline (tonic
         // drops this future when it fires).
+        let waiting = Queued::new(&self.metrics);
         let slot = self
             .plan_slots
             .clone()
             .acquire_owned()
             .await
             .map_err(|e| ServiceError::Internal(e.to_string()))?;
+        drop(waiting);
         self.metrics.plans_in_flight.inc();
         let stop_at = timeout.map(|t| received + t.saturating_sub(reply_margin(t)));
         Ok(Job {
@@ -169,6 +193,7 @@ impl Shared {
             gripper,
             plan,
             stop_at,
+            cancel: Arc::new(Cancel::with_deadline(stop_at)),
             _slot: PlanSlot {
                 _admission: admission,
                 _slot: slot,
@@ -177,7 +202,8 @@ impl Shared {
         })
     }
 
-    /// Decodes the cloud, indexes it and plans; blocking (run on a blocking thread).
+    /// Decodes the cloud, indexes it and plans; blocking (run on a blocking thread). Every
+    /// phase stops when the job's cancel flag is raised or its deadline passes.
     pub fn run(
         &self,
         job: Job,
@@ -188,19 +214,26 @@ impl Shared {
             gripper,
             mut plan,
             stop_at,
+            cancel,
             _slot,
         } = job;
         let started = Instant::now();
         let decoded = convert::decode_cloud(request.cloud.as_ref(), self.max_points)?;
+        drop(request);
         let points = decoded.cloud.len();
         let surface = ObjectSurface::with_normals_estimated(
             decoded.cloud,
             decoded.normal_neighbours,
             decoded.viewpoint_m,
+            &cancel,
         )
-        .map_err(|e| convert::ConversionError::Invalid {
-            field: "cloud".into(),
-            why: e.to_string(),
+        .map_err(|e| match e {
+            CloudError::Stopped(why) => ServiceError::Stopped(why),
+            e => convert::ConversionError::Invalid {
+                field: "cloud".into(),
+                why: e.to_string(),
+            }
+            .into(),
         })?;
         let prepare_s = started.elapsed().as_secs_f64();
         self.metrics.request_points.observe(points as f64);
@@ -220,7 +253,7 @@ impl Shared {
             );
         }
         plan.time_budget_s = Some(budget.max(MIN_BUDGET_S));
-        let result = grasp_planner::plan_streaming(&surface, &gripper, &plan, on_grasp)?;
+        let result = grasp_planner::plan_streaming(&surface, &gripper, &plan, &cancel, on_grasp)?;
         self.metrics.isf_runs.inc_by(result.stats.isf_runs as u64);
         self.metrics
             .grasps_returned
@@ -268,14 +301,13 @@ impl GraspPlanner for GraspService {
         request: Request<v1::PlanGraspsRequest>,
     ) -> Result<Response<v1::PlanGraspsResponse>, Status> {
         let job = self.shared.admit(request).await?;
-        let cancel = CancelOnDrop(Arc::new(AtomicBool::new(false)));
-        let cancelled = cancel.0.clone();
+        // Dropped with this future when the client goes away: the plan stops at its next
+        // batch and frees its slot.
+        let cancel = CancelOnDrop(job.cancel.clone());
         let shared = self.shared.clone();
-        let reply = tokio::task::spawn_blocking(move || {
-            shared.run(job, &mut |_| !cancelled.load(Ordering::Relaxed))
-        })
-        .await
-        .map_err(|e| ServiceError::Internal(format!("planning thread lost: {e}")))??;
+        let reply = tokio::task::spawn_blocking(move || shared.run(job, &mut |_| true))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("planning thread lost: {e}")))??;
         drop(cancel);
         Ok(Response::new(reply))
     }
@@ -288,6 +320,13 @@ impl GraspPlanner for GraspService {
     ) -> Result<Response<Self::StreamGraspsStream>, Status> {
         let job = self.shared.admit(request).await?;
         let (tx, rx) = tokio::sync::mpsc::channel(STREAM_BUFFER);
+        // The client going away closes the channel: stop planning then, not only when the
+        // next grasp fails to send.
+        let (closed, cancel) = (tx.clone(), job.cancel.clone());
+        tokio::spawn(async move {
+            closed.closed().await;
+            cancel.cancel();
+        });
         let shared = self.shared.clone();
         tokio::task::spawn_blocking(move || {
             let mut found = 0usize;

@@ -952,3 +952,374 @@ async fn a_short_deadline_returns_the_grasps_found_by_then() {
         "the grasps found by the deadline are returned: {stats:?}"
     );
 }
+
+/// `http_get` with an `Accept` header: status, content type and body.
+fn http_get_accept(addr: SocketAddr, path: &str, accept: &str) -> (u16, String, String) {
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2)).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    write!(
+        s,
+        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nAccept: {accept}\r\nConnection: close\r\n\r\n"
+    )
+    .unwrap();
+    let mut text = String::new();
+    s.read_to_string(&mut text).unwrap();
+    let code = text
+        .split_whitespace()
+        .nth(1)
+        .and_then(|c| c.parse().ok())
+        .unwrap_or(0);
+    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
+    let content_type = head
+        .lines()
+        .find_map(|l| {
+            l.to_ascii_lowercase()
+                .strip_prefix("content-type: ")
+                .map(str::to_owned)
+        })
+        .unwrap_or_default();
+    (code, content_type, body.to_owned())
+}
+
+/// Polls `/metrics` until `series` (with `labels`) reads `want`, or `limit` passes; the last
+/// value read.
+fn wait_for_metric(
+    server: &Server,
+    series: &str,
+    labels: &[&str],
+    want: f64,
+    limit: Duration,
+) -> Option<f64> {
+    let start = Instant::now();
+    loop {
+        let value = metric(&http_get(server.admin, "/metrics").1, series, labels);
+        if value == Some(want) || start.elapsed() > limit {
+            return value;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// A plan that runs until it is stopped: many more grasps and runs than exist.
+fn endless_plan() -> v1::PlanGraspsRequest {
+    plan_request(&pin_cloud(), 1000, 1_000_000, 1)
+}
+
+/// Regression: a cancelled unary `PlanGrasps` kept planning to the 10 s cap, holding its slot
+/// (cancellation was checked only when a grasp was accepted); the abandoned call was not
+/// counted in the metrics either.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_cancelled_unary_plan_frees_its_slot_and_is_counted() {
+    let server = Server::start(&[
+        "--max-concurrent-plans",
+        "1",
+        "--max-queued-plans",
+        "0",
+        "--max-plan-time-s",
+        "30",
+    ]);
+    let client = server.client().await.with_deadline(Duration::from_secs(30));
+    let call = tokio::spawn({
+        let client = client.clone();
+        async move { client.plan(endless_plan()).await }
+    });
+    assert_eq!(
+        wait_for_metric(
+            &server,
+            "grasp_plans_in_flight",
+            &[],
+            1.0,
+            Duration::from_secs(10)
+        ),
+        Some(1.0),
+        "the plan started"
+    );
+    call.abort();
+    let aborted = Instant::now();
+    assert_eq!(
+        wait_for_metric(
+            &server,
+            "grasp_plans_in_flight",
+            &[],
+            0.0,
+            Duration::from_secs(5)
+        ),
+        Some(0.0),
+        "the slot was freed"
+    );
+    let freed = aborted.elapsed();
+    // Generous for a loaded debug build; the plan stops at its next batch (milliseconds).
+    assert!(freed < Duration::from_secs(1), "slot freed after {freed:?}");
+    let (_, text) = http_get(server.admin, "/metrics");
+    assert_eq!(
+        metric(
+            &text,
+            "grpc_server_handled_total",
+            &["PlanGrasps", "grpc_code=\"CANCELLED\""]
+        ),
+        Some(1.0),
+        "{text}"
+    );
+    // The one slot takes the next plan.
+    let reply = client
+        .plan(plan_request(&pin_cloud(), 1, 5, 0))
+        .await
+        .expect("the next plan gets the slot");
+    assert!(reply.stats.is_some());
+}
+
+/// Regression: normal estimation ignored the deadline (k = 1024 held a slot 29 s, the defaults
+/// on the largest clouds 4 s against a 2 s deadline), and `normal_neighbours = 4294967295`
+/// made it O(N²).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn preparing_a_cloud_obeys_the_deadline_and_the_neighbour_cap() {
+    let server = Server::start(&["--max-concurrent-plans", "1", "--max-queued-plans", "0"]);
+    let client = server.client().await;
+    let mut huge_k = plan_request(&pin_cloud(), 1, 5, 0);
+    huge_k.cloud.as_mut().unwrap().normal_neighbours = u32::MAX;
+    let err = client.plan(huge_k).await.unwrap_err();
+    let grasp_client::ClientError::Status(status) = err else {
+        panic!("{err}")
+    };
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(
+        status.message().starts_with("cloud.normal_neighbours"),
+        "{}",
+        status.message()
+    );
+    // 400k points without normals at the largest k: far more than 150 ms of estimation in a
+    // debug build; the deadline must end it and free the slot.
+    let points: Vec<nalgebra::Point3<f32>> = (0..400_000u32)
+        .map(|i| {
+            let (a, b) = (f64::from(i % 631) * 0.0007, f64::from(i / 631) * 0.0007);
+            nalgebra::Point3::new(a as f32, b as f32, (a * 37.0).sin() as f32 * 0.002)
+        })
+        .collect();
+    let mut request = plan_request(&PointCloud::new(points).unwrap(), 1, 5, 0);
+    request.cloud.as_mut().unwrap().normal_neighbours = 64;
+    let deadline = Duration::from_millis(150);
+    let started = Instant::now();
+    let result = client.clone().with_deadline(deadline).plan(request).await;
+    let err = result.expect_err("planned 400k points with normals in 150 ms");
+    // The server answers DEADLINE_EXCEEDED; when its answer is later than the client's own
+    // timer (the KD-tree build is not interruptible), the client reports its timeout.
+    assert!(
+        matches!(err, grasp_client::ClientError::Status(ref s)
+            if matches!(s.code(), Code::DeadlineExceeded | Code::Cancelled)),
+        "{err}"
+    );
+    assert_eq!(
+        wait_for_metric(
+            &server,
+            "grasp_plans_in_flight",
+            &[],
+            0.0,
+            Duration::from_secs(5)
+        ),
+        Some(0.0),
+        "the slot is freed"
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "the estimation ran past the deadline: {:?}",
+        started.elapsed()
+    );
+    assert!(
+        client
+            .plan(plan_request(&pin_cloud(), 1, 5, 0))
+            .await
+            .is_ok()
+    );
+}
+
+/// Regression: a 296-byte gripper (a mesh with `spacing_m = 1e-300`) crashed the server, and
+/// 2000 fingers grew it to 1.5 GB before the total was checked.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn hostile_gripper_specs_are_refused_at_once() {
+    let server = Server::start(&[]);
+    let client = server.client().await;
+    let base = grasp_planner::catalogue::builtin("default")
+        .unwrap()
+        .spec()
+        .clone();
+    let mut tiny_spacing = base.clone();
+    tiny_spacing.fingers[1].surface = grasp_planner::gripper::SurfaceSpec {
+        mesh: Some(grasp_planner::gripper::MeshSpec {
+            vertices_m: vec![
+                [0.01, -0.008, -0.008],
+                [0.01, 0.008, -0.008],
+                [0.01, 0.008, 0.008],
+            ],
+            triangles: vec![[0, 2, 1]],
+            spacing_m: 1e-300,
+        }),
+        ..Default::default()
+    };
+    let mut many_fingers = base.clone();
+    many_fingers.fingers = vec![base.fingers[1].clone(); 2000];
+    for (what, spec, needle) in [
+        ("tiny mesh spacing", tiny_spacing, "points"),
+        ("2000 fingers", many_fingers, "fingers has 2000"),
+    ] {
+        let mut request = plan_request(&pin_cloud(), 1, 5, 0);
+        request.gripper = Some(v1::GripperRef {
+            source: Some(v1::gripper_ref::Source::Spec(convert::to_gripper_spec(
+                &spec,
+            ))),
+        });
+        let started = Instant::now();
+        let err = client.plan(request).await.expect_err(what);
+        let grasp_client::ClientError::Status(status) = err else {
+            panic!("{what}: {err}")
+        };
+        assert_eq!(status.code(), Code::InvalidArgument, "{what}");
+        assert!(
+            status.message().contains(needle),
+            "{what}: {}",
+            status.message()
+        );
+        assert!(
+            started.elapsed() < Duration::from_secs(1),
+            "{what}: {:?}",
+            started.elapsed()
+        );
+    }
+    let (_, text) = http_get(server.admin, "/metrics");
+    let rss = metric(&text, "process_resident_memory_bytes", &[]).unwrap();
+    assert!(
+        rss < 512e6,
+        "resident memory {rss} bytes after the hostile specs"
+    );
+}
+
+/// Regression: an oversize message got `OUT_OF_RANGE` without naming the limit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_oversize_message_is_resource_exhausted_and_names_the_flag() {
+    let server = Server::start(&["--max-message-bytes", "100000"]);
+    let client = server.client().await;
+    let points: Vec<nalgebra::Point3<f32>> = (0..20_000u16)
+        .map(|i| nalgebra::Point3::new(f32::from(i) * 1e-5, 0.0, 0.0))
+        .collect();
+    let err = client
+        .plan(plan_request(&PointCloud::new(points).unwrap(), 1, 5, 0))
+        .await
+        .expect_err("a 240 kB request under a 100 kB limit");
+    let grasp_client::ClientError::Status(status) = err else {
+        panic!("{err}")
+    };
+    assert_eq!(
+        status.code(),
+        Code::ResourceExhausted,
+        "{}",
+        status.message()
+    );
+    assert!(
+        status.message().contains("--max-message-bytes"),
+        "{}",
+        status.message()
+    );
+}
+
+/// Regression: shutdown waited the whole grace period (10 s) for an open health `Watch`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_with_an_open_health_watch_exits_after_the_drain_delay() {
+    let mut server = Server::start(&["--drain-delay-s", "0.3", "--shutdown-grace-s", "10"]);
+    let channel = tonic::transport::Endpoint::from_shared(server.endpoint())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let mut watch = health
+        .watch(tonic_health::pb::HealthCheckRequest {
+            service: String::new(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert!(watch.message().await.unwrap().is_some());
+    let started = Instant::now();
+    server.terminate();
+    let exited = tokio::task::spawn_blocking(move || server.wait_exit(Duration::from_secs(15)))
+        .await
+        .unwrap();
+    assert!(exited, "no clean exit");
+    assert!(
+        started.elapsed() < Duration::from_millis(1300),
+        "exit took {:?} with a watch open",
+        started.elapsed()
+    );
+    // The watch saw NOT_SERVING, then the end of its stream.
+    let ended = tokio::time::timeout(Duration::from_secs(2), async {
+        while let Ok(Some(_)) = watch.message().await {}
+    })
+    .await;
+    assert!(ended.is_ok(), "the watch stream did not end");
+}
+
+/// Regression: `/metrics` served only `OpenMetrics`, so `promtool check metrics` failed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn metrics_speak_the_classic_format_when_asked() {
+    let server = Server::start(&[]);
+    let (code, content_type, text) = http_get_accept(server.admin, "/metrics", "text/plain");
+    assert_eq!(code, 200);
+    assert!(
+        content_type.starts_with("text/plain; version=0.0.4"),
+        "{content_type}"
+    );
+    assert!(
+        text.contains("# TYPE grasp_isf_runs_total counter"),
+        "{text}"
+    );
+    assert!(
+        text.contains("grasp_plans_shed_total{reason=\"overloaded\"} 0"),
+        "{text}"
+    );
+    assert!(!text.contains("# EOF"));
+    let (_, content_type, text) = http_get_accept(
+        server.admin,
+        "/metrics",
+        "application/openmetrics-text;version=1.0.0,text/plain;q=0.5",
+    );
+    assert!(
+        content_type.starts_with("application/openmetrics-text"),
+        "{content_type}"
+    );
+    assert!(text.trim_end().ends_with("# EOF"));
+    // promtool, where CI unpacked it (or on PATH), must accept the classic text.
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let promtool = [
+        root.join("target/promtool/usr/bin/promtool"),
+        PathBuf::from("promtool"),
+    ]
+    .into_iter()
+    .find(|p| {
+        Command::new(p)
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success())
+    });
+    if let Some(promtool) = promtool {
+        let (_, _, text) = http_get_accept(server.admin, "/metrics", "text/plain");
+        let mut child = Command::new(promtool)
+            .args(["check", "metrics"])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        child
+            .stdin
+            .take()
+            .unwrap()
+            .write_all(text.as_bytes())
+            .unwrap();
+        let out = child.wait_with_output().unwrap();
+        assert!(
+            out.status.success(),
+            "promtool: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}

@@ -31,6 +31,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
+use crate::cancel::{Cancel, Stopped};
 use crate::gripper::Gripper;
 use crate::isf::ObjectSurface;
 use crate::math::{Pose, Real, Vector3};
@@ -168,24 +169,26 @@ pub fn plan(
     gripper: &Gripper,
     request: &PlanRequest,
 ) -> Result<PlanResult, PlanError> {
-    plan_streaming(surface, gripper, request, &mut |_| true)
+    plan_streaming(surface, gripper, request, &Cancel::new(), &mut |_| true)
 }
 
 /// Plans grasps with the request's explorer, calling `on_grasp` for each distinct grasp as it
-/// is accepted (anytime use); `on_grasp` returning false stops planning (the caller went
-/// away). [`Mode::Learned`] needs a model the planner does not hold: callers with one use
-/// [`plan_with_explorer`].
+/// is accepted (anytime use). Planning stops, keeping what it found, when `on_grasp` returns
+/// false or `cancel` says so (checked before every batch: [`PlanStop::Cancelled`], or
+/// [`PlanStop::TimeBudget`] for its deadline). [`Mode::Learned`] needs a model the planner
+/// does not hold: callers with one use [`plan_with_explorer`].
 pub fn plan_streaming(
     surface: &ObjectSurface,
     gripper: &Gripper,
     request: &PlanRequest,
+    cancel: &Cancel,
     on_grasp: &mut dyn FnMut(&Grasp) -> bool,
 ) -> Result<PlanResult, PlanError> {
     if request.mode == Mode::Learned {
         request.validate()?;
         return Err(PlanError::LearnedUnavailable);
     }
-    plan_with_explorer(surface, gripper, request, Bandit::new, on_grasp)
+    plan_with_explorer(surface, gripper, request, Bandit::new, cancel, on_grasp)
 }
 
 /// Plans grasps with the explorer that `explorer` builds for the prepared scene (see
@@ -195,6 +198,7 @@ pub fn plan_with_explorer<E: Explorer>(
     gripper: &Gripper,
     request: &PlanRequest,
     explorer: impl FnOnce(&Scene<'_>) -> E,
+    cancel: &Cancel,
     on_grasp: &mut dyn FnMut(&Grasp) -> bool,
 ) -> Result<PlanResult, PlanError> {
     let t0 = Instant::now();
@@ -211,7 +215,7 @@ pub fn plan_with_explorer<E: Explorer>(
     let mut proposals = Vec::with_capacity(request.batch_size);
     let search_start = Instant::now();
     stats.stop = loop {
-        if let Some(stop) = budget_spent(request, &stats, grasps.len(), t0) {
+        if let Some(stop) = budget_spent(request, &stats, grasps.len(), t0, cancel) {
             break stop;
         }
         // Propose a batch.
@@ -278,8 +282,14 @@ fn budget_spent(
     stats: &PlanStats,
     grasps: usize,
     t0: Instant,
+    cancel: &Cancel,
 ) -> Option<PlanStop> {
-    if grasps >= request.max_grasps {
+    if let Some(why) = cancel.check() {
+        Some(match why {
+            Stopped::Cancelled => PlanStop::Cancelled,
+            Stopped::DeadlineExceeded => PlanStop::TimeBudget,
+        })
+    } else if grasps >= request.max_grasps {
         Some(PlanStop::GraspsFound)
     } else if stats.isf_runs >= request.max_isf_runs {
         Some(PlanStop::RunBudget)
