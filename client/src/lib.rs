@@ -1,25 +1,40 @@
-//! A small async client for the `grasp.v1.GraspPlanner` service: connect to one of several
-//! endpoints with retry and exponential backoff, a deadline on every call, and helpers to
-//! read clouds (`.ply`, `.pcd`) and gripper files for a request.
+//! A small async client for the `grasp.v1.GraspPlanner` service that balances over replicas:
+//! every call goes to the endpoint with the fewest calls in flight, endpoints that fail are
+//! ejected for a while, and idempotent calls are retried on another replica within the
+//! caller's deadline (`balance.rs`; the endpoint forms, `dns://` included, in `target.rs`).
+//! Also helpers to read clouds (`.ply`, `.pcd`) and gripper files for a request.
 //!
 //! It depends on the planner only for its data types (clouds, gripper specs), never the
 //! other way round.
 
+pub mod balance;
 pub mod cloud_file;
 pub mod render;
+pub mod target;
 
-use std::time::Duration;
+use std::pin::Pin;
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, ready};
+use std::time::{Duration, Instant};
 
 use grasp_proto::v1::{self, grasp_planner_client::GraspPlannerClient};
-use tonic::transport::{Channel, Endpoint};
+use tokio_stream::Stream;
+use tonic::transport::Channel;
 use tonic_health::pb::{
     HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient,
 };
 
+pub use balance::EndpointStats;
+use balance::{Ejection, Lease, Pool, lock};
+use target::Target;
+
+/// Largest message either way: a multi-million-point cloud with normals.
+const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
+
 /// Why the client could not do what was asked.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    /// An endpoint is not a valid URI.
+    /// An endpoint is not a valid URI or `dns://` name.
     #[error("invalid endpoint {endpoint:?}: {why}")]
     BadEndpoint {
         /// The endpoint given.
@@ -32,12 +47,12 @@ pub enum ClientError {
     Unreachable {
         /// The endpoints tried.
         endpoints: Vec<String>,
-        /// Connection attempts made.
+        /// Connection rounds made.
         attempts: usize,
         /// The last error.
         last: String,
     },
-    /// The server answered with an error status.
+    /// The server answered with an error status (after the retries, when it may be retried).
     #[error("{}: {}", grasp_code_name(.0.code()), .0.message())]
     Status(#[from] tonic::Status),
     /// A gripper file does not parse.
@@ -57,18 +72,33 @@ fn grasp_code_name(code: tonic::Code) -> String {
 /// How to reach the service.
 #[derive(Debug, Clone)]
 pub struct ClientConfig {
-    /// Endpoints, tried in order (`http://host:port`).
+    /// Endpoints to balance over: `http://host:port`, `host:port` (taken as `http://`), or
+    /// `dns://name:port`, every address of which is an endpoint, re-resolved every
+    /// `resolve_interval` (a Kubernetes headless Service).
     pub endpoints: Vec<String>,
-    /// Limit on one connection attempt.
+    /// Limit on one connection attempt, and on one health probe of an ejected endpoint.
     pub connect_timeout: Duration,
-    /// Connection attempts over all endpoints before giving up.
+    /// Connection rounds (each tries every endpoint at once) before `connect` gives up; it
+    /// succeeds as soon as a round reaches one endpoint.
     pub attempts: usize,
     /// First backoff between rounds; doubles each round up to `max_backoff`.
     pub initial_backoff: Duration,
     /// Longest backoff.
     pub max_backoff: Duration,
-    /// Deadline of every call.
+    /// Deadline of every call, all its tries together.
     pub deadline: Duration,
+    /// Most tries of one call (the first included), each on another endpoint; 1 turns
+    /// retries off. Calls are retried on `UNAVAILABLE`, `RESOURCE_EXHAUSTED` and transport
+    /// errors; every call of the service is idempotent (the same request gets the same
+    /// answer), and a stream is retried only before its first message.
+    pub max_tries: usize,
+    /// How long an endpoint that failed (transport error, `UNAVAILABLE`) is skipped before a
+    /// health probe may readmit it; doubles with each failure in a row up to `max_ejection`.
+    pub ejection: Duration,
+    /// Longest ejection.
+    pub max_ejection: Duration,
+    /// How often `dns://` names are resolved again.
+    pub resolve_interval: Duration,
 }
 
 impl Default for ClientConfig {
@@ -80,83 +110,120 @@ impl Default for ClientConfig {
             initial_backoff: Duration::from_millis(100),
             max_backoff: Duration::from_secs(2),
             deadline: Duration::from_secs(10),
+            max_tries: 3,
+            ejection: Duration::from_secs(1),
+            max_ejection: Duration::from_secs(30),
+            resolve_interval: Duration::from_secs(5),
         }
     }
 }
 
-/// A connected client. Cheap to clone (one HTTP/2 connection, multiplexed).
+/// A connected client over one or more replicas. Cheap to clone: clones share the endpoints,
+/// their HTTP/2 connections (one per endpoint, multiplexed) and their counters.
 #[derive(Debug, Clone)]
 pub struct GraspClient {
-    planner: GraspPlannerClient<Channel>,
-    health: HealthClient<Channel>,
+    pool: Arc<Mutex<Pool<Channel>>>,
     deadline: Duration,
+    max_tries: usize,
     endpoint: String,
 }
 
 impl GraspClient {
-    /// Connects to the first endpoint that answers, retrying with exponential backoff.
+    /// Resolves the endpoints and connects to all of them at once, retrying rounds with
+    /// exponential backoff until one answers; those that did not are ejected (and probed in
+    /// the background). A task started here probes ejected endpoints and re-resolves `dns://`
+    /// names until the last clone is dropped; call it within a tokio runtime.
     pub async fn connect(config: &ClientConfig) -> Result<Self, ClientError> {
-        let endpoints = config
+        let targets = config
             .endpoints
             .iter()
-            .map(|e| {
-                Endpoint::from_shared(e.clone())
-                    .map(|ep| {
-                        // Windows sized for multi-megabyte clouds (HTTP/2's default is 64 KiB).
-                        ep.connect_timeout(config.connect_timeout)
-                            .tcp_nodelay(true)
-                            .initial_stream_window_size(Some(grasp_proto::H2_STREAM_WINDOW_BYTES))
-                            .initial_connection_window_size(Some(
-                                grasp_proto::H2_CONNECTION_WINDOW_BYTES,
-                            ))
-                    })
-                    .map_err(|err| ClientError::BadEndpoint {
-                        endpoint: e.clone(),
-                        why: err.to_string(),
-                    })
-            })
+            .map(|e| Target::parse(e))
             .collect::<Result<Vec<_>, _>>()?;
+        let rounds = config.attempts.max(1);
         let mut backoff = config.initial_backoff;
         let mut last = String::from("no endpoints given");
-        let mut attempts = 0;
-        let max_message = 256 * 1024 * 1024;
-        while attempts < config.attempts.max(1) {
-            for (ep, name) in endpoints.iter().zip(&config.endpoints) {
-                if attempts >= config.attempts.max(1) {
-                    break;
-                }
-                attempts += 1;
-                match ep.connect().await {
-                    Ok(channel) => {
-                        return Ok(Self {
-                            planner: GraspPlannerClient::new(channel.clone())
-                                .max_decoding_message_size(max_message)
-                                .max_encoding_message_size(max_message),
-                            health: HealthClient::new(channel),
-                            deadline: config.deadline,
-                            endpoint: name.clone(),
-                        });
+        for round in 1..=rounds {
+            if targets.is_empty() {
+                break;
+            }
+            let (urls, errors) = target::resolve(&targets).await;
+            if let Some(e) = errors.last() {
+                last.clone_from(e);
+            }
+            let endpoints = urls
+                .iter()
+                .map(|u| target::endpoint(u, config.connect_timeout))
+                .collect::<Result<Vec<_>, _>>()?;
+            let mut connecting = tokio::task::JoinSet::new();
+            for (i, ep) in endpoints.iter().enumerate() {
+                let ep = ep.clone();
+                connecting.spawn(async move { (i, ep.connect().await) });
+            }
+            let mut channels: Vec<Option<Channel>> = vec![None; urls.len()];
+            while let Some(joined) = connecting.join_next().await {
+                match joined {
+                    Ok((i, Ok(channel))) => channels[i] = Some(channel),
+                    Ok((i, Err(e))) => {
+                        last = format!("{}: {}", urls[i], error_chain(&e));
+                        tracing::debug!(error = %last, "connect failed");
                     }
-                    Err(e) => {
-                        last = format!("{name}: {e}");
-                        tracing::debug!(endpoint = %name, error = %e, "connect failed");
-                    }
+                    Err(e) => last = format!("connecting: {e}"),
                 }
             }
-            tokio::time::sleep(backoff).await;
-            backoff = (backoff * 2).min(config.max_backoff);
+            if let Some(first) = channels.iter().position(Option::is_some) {
+                let now = Instant::now();
+                let mut pool = Pool::new(Ejection {
+                    base: config.ejection,
+                    max: config.max_ejection.max(config.ejection),
+                });
+                for ((url, ep), channel) in urls.iter().zip(&endpoints).zip(channels) {
+                    match channel {
+                        Some(channel) => pool.insert(url.clone(), channel, None),
+                        None => pool.insert(url.clone(), ep.connect_lazy(), Some(now)),
+                    }
+                }
+                let pool = Arc::new(Mutex::new(pool));
+                target::spawn_maintenance(
+                    &pool,
+                    target::Maintenance {
+                        targets,
+                        resolve_interval: config.resolve_interval,
+                        probe_tick: (config.ejection / 4)
+                            .clamp(Duration::from_millis(20), Duration::from_secs(1)),
+                        connect_timeout: config.connect_timeout,
+                    },
+                );
+                return Ok(Self {
+                    pool,
+                    deadline: config.deadline,
+                    max_tries: config.max_tries,
+                    endpoint: urls[first].clone(),
+                });
+            }
+            if round < rounds {
+                tokio::time::sleep(backoff).await;
+                backoff = (backoff * 2).min(config.max_backoff);
+            }
         }
         Err(ClientError::Unreachable {
             endpoints: config.endpoints.clone(),
-            attempts,
+            attempts: rounds,
             last,
         })
     }
 
-    /// The endpoint this client is connected to.
+    /// The first endpoint that accepted a connection in `connect`; calls go to every endpoint
+    /// (see [`GraspClient::endpoint_stats`]).
     #[must_use]
     pub fn endpoint(&self) -> &str {
         &self.endpoint
+    }
+
+    /// The counters of every endpoint now (calls, failures, in flight, ejected), sorted by
+    /// endpoint; shared by all clones of this client.
+    #[must_use]
+    pub fn endpoint_stats(&self) -> Vec<EndpointStats> {
+        lock(&self.pool).stats()
     }
 
     /// The same client with another call deadline.
@@ -166,10 +233,30 @@ impl GraspClient {
         self
     }
 
-    fn request<T>(&self, message: T) -> tonic::Request<T> {
-        let mut r = tonic::Request::new(message);
-        r.set_timeout(self.deadline);
-        r
+    /// When a call started now must end.
+    fn deadline_from_now(&self) -> Instant {
+        // A deadline too far to represent is no deadline: a year is as good.
+        let now = Instant::now();
+        now.checked_add(self.deadline)
+            .unwrap_or_else(|| now + Duration::from_secs(365 * 24 * 3600))
+    }
+
+    /// One balanced unary call: `send` on the picked endpoint's channel, retried per
+    /// [`ClientConfig::max_tries`], each try's `grpc-timeout` what is left of the deadline.
+    async fn unary<Req, Rep, F, Fut>(&self, message: Req, send: F) -> Result<Rep, ClientError>
+    where
+        Req: Clone,
+        F: Fn(Channel, tonic::Request<Req>) -> Fut,
+        Fut: Future<Output = Result<tonic::Response<Rep>, tonic::Status>>,
+    {
+        let (reply, _lease) = balance::call(
+            &self.pool,
+            self.deadline_from_now(),
+            self.max_tries,
+            |channel, left| send(channel, timed(message.clone(), left)),
+        )
+        .await?;
+        Ok(reply.into_inner())
     }
 
     /// Plans grasps (unary).
@@ -177,25 +264,35 @@ impl GraspClient {
         &self,
         request: v1::PlanGraspsRequest,
     ) -> Result<v1::PlanGraspsResponse, ClientError> {
-        Ok(self
-            .planner
-            .clone()
-            .plan_grasps(self.request(request))
-            .await?
-            .into_inner())
+        self.unary(request, |channel, r| async move {
+            planner(channel).plan_grasps(r).await
+        })
+        .await
     }
 
     /// Plans grasps, receiving each as it is found; the last message is the ranked result.
-    pub async fn stream(
-        &self,
-        request: v1::PlanGraspsRequest,
-    ) -> Result<tonic::Streaming<v1::StreamGraspsResponse>, ClientError> {
-        Ok(self
-            .planner
-            .clone()
-            .stream_grasps(self.request(request))
-            .await?
-            .into_inner())
+    /// Returns once the first message has arrived: until then the call is retried like a
+    /// unary one, after it the stream is bound to its replica (an error ends it).
+    pub async fn stream(&self, request: v1::PlanGraspsRequest) -> Result<GraspStream, ClientError> {
+        let ((first, inner), lease) = balance::call(
+            &self.pool,
+            self.deadline_from_now(),
+            self.max_tries,
+            |channel, left| {
+                let request = timed(request.clone(), left);
+                async move {
+                    let mut inner = planner(channel).stream_grasps(request).await?.into_inner();
+                    let first = inner.message().await?;
+                    Ok((first, inner))
+                }
+            },
+        )
+        .await?;
+        Ok(GraspStream {
+            first,
+            inner,
+            lease: Some(lease),
+        })
     }
 
     /// Validates a gripper.
@@ -206,12 +303,10 @@ impl GraspClient {
         let req = v1::ValidateGripperRequest {
             gripper: Some(gripper),
         };
-        Ok(self
-            .planner
-            .clone()
-            .validate_gripper(self.request(req))
-            .await?
-            .into_inner())
+        self.unary(req, |channel, r| async move {
+            planner(channel).validate_gripper(r).await
+        })
+        .await
     }
 
     /// Lists the server's catalogue.
@@ -220,26 +315,99 @@ impl GraspClient {
         include_spec: bool,
     ) -> Result<v1::ListGrippersResponse, ClientError> {
         let req = v1::ListGrippersRequest { include_spec };
-        Ok(self
-            .planner
-            .clone()
-            .list_grippers(self.request(req))
-            .await?
-            .into_inner())
+        self.unary(req, |channel, r| async move {
+            planner(channel).list_grippers(r).await
+        })
+        .await
     }
 
-    /// The health of `service` (`""` for the server as a whole).
+    /// The health of `service` (`""` for the server as a whole) on one replica, picked like
+    /// any call.
     pub async fn health(&self, service: &str) -> Result<ServingStatus, ClientError> {
         let req = HealthCheckRequest {
             service: service.to_owned(),
         };
         let reply = self
-            .health
-            .clone()
-            .check(self.request(req))
-            .await?
-            .into_inner();
+            .unary(req, |channel, r| async move {
+                HealthClient::new(channel).check(r).await
+            })
+            .await?;
         Ok(ServingStatus::try_from(reply.status).unwrap_or(ServingStatus::Unknown))
+    }
+}
+
+/// An error and its sources, `: `-separated, repeats left out (tonic's own message is only
+/// "transport error", and its sources say some things twice).
+fn error_chain(err: &dyn std::error::Error) -> String {
+    let mut text = err.to_string();
+    let mut previous = text.clone();
+    let mut source = err.source();
+    while let Some(e) = source {
+        let line = e.to_string();
+        if line != previous {
+            text.push_str(": ");
+            text.push_str(&line);
+        }
+        previous = line;
+        source = e.source();
+    }
+    text
+}
+
+fn planner(channel: Channel) -> GraspPlannerClient<Channel> {
+    GraspPlannerClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES)
+}
+
+/// `message` as a request whose `grpc-timeout` is `timeout`.
+fn timed<T>(message: T, timeout: Duration) -> tonic::Request<T> {
+    let mut r = tonic::Request::new(message);
+    r.set_timeout(timeout);
+    r
+}
+
+/// The messages of a `StreamGrasps` call: each grasp as found, then the ranked result. Read
+/// it with [`GraspStream::message`] or as a [`Stream`]. While open it counts as a call in
+/// flight on its replica.
+#[derive(Debug)]
+pub struct GraspStream {
+    /// The first message, read before the stream was handed out (absent once read, or when
+    /// the stream ended without one).
+    first: Option<v1::StreamGraspsResponse>,
+    inner: tonic::Streaming<v1::StreamGraspsResponse>,
+    /// The replica's in-flight count; released when the stream ends or is dropped.
+    lease: Option<Lease<Channel>>,
+}
+
+impl GraspStream {
+    /// The next message; `None` once the stream has ended.
+    pub async fn message(&mut self) -> Result<Option<v1::StreamGraspsResponse>, tonic::Status> {
+        std::future::poll_fn(|cx| Pin::new(&mut *self).poll_next(cx))
+            .await
+            .transpose()
+    }
+}
+
+impl Stream for GraspStream {
+    type Item = Result<v1::StreamGraspsResponse, tonic::Status>;
+
+    fn poll_next(mut self: Pin<&mut Self>, cx: &mut Context<'_>) -> Poll<Option<Self::Item>> {
+        let this = &mut *self;
+        if let Some(first) = this.first.take() {
+            return Poll::Ready(Some(Ok(first)));
+        }
+        let item = ready!(Pin::new(&mut this.inner).poll_next(cx));
+        match &item {
+            Some(Ok(_)) => {}
+            None => drop(this.lease.take()),
+            Some(Err(status)) => {
+                if let Some(mut lease) = this.lease.take() {
+                    lease.record(balance::classify(status).0);
+                }
+            }
+        }
+        Poll::Ready(item)
     }
 }
 
