@@ -1,7 +1,8 @@
 //! `graspctl`: talk to a grasp-server from the shell.
 //!
 //! `graspctl plan --cloud scene.ply --gripper default --n 10 [--json] [--png out.png]`,
-//! `graspctl grippers`, `graspctl validate FILE.toml`, `graspctl health`.
+//! `graspctl grippers`, `graspctl validate FILE.toml`, `graspctl health`; `--endpoint` takes
+//! one or more servers (URLs, `host:port`, or `dns://name:port`) and balances over them.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -20,7 +21,11 @@ use serde_json::json;
     version
 )]
 struct Cli {
-    /// Server endpoint(s), tried in order.
+    /// Server endpoint(s), comma-separated; calls are balanced over all of them (fewest in
+    /// flight first; a failed one is skipped for a while; plans are retried on another within
+    /// the deadline). Each is a URL (`http://host:port`; `host:port` means `http://`) or
+    /// `dns://name:port`: every address the name resolves to (a Kubernetes headless
+    /// Service), resolved again every few seconds.
     #[arg(
         long = "endpoint",
         env = "GRASP_ENDPOINT",
