@@ -9,133 +9,20 @@
     clippy::float_cmp
 )]
 
-use std::io::{BufRead, BufReader, Read, Write};
+mod common;
+
+use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::PathBuf;
+use std::process::Command;
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
+use common::{Server, bin_dir, pin_cloud, plan_request};
 use grasp_client::{ClientConfig, GraspClient, cloud_file};
 use grasp_planner::{ObjectSurface, PlanRequest, PointCloud};
 use grasp_proto::{convert, v1};
 use tonic::Code;
-
-/// Where cargo put this profile's binaries (`target/debug`), building the two we run.
-fn bin_dir() -> &'static Path {
-    static DIR: OnceLock<PathBuf> = OnceLock::new();
-    DIR.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test executable path");
-        let dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>")
-            .to_path_buf();
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let mut cmd = Command::new(cargo);
-        cmd.args([
-            "build",
-            "-p",
-            "grasp-server",
-            "-p",
-            "grasp-client",
-            "--bins",
-        ]);
-        // The test profile (optimised planner, same target/debug folder) unless the tests
-        // themselves run in release.
-        if dir.file_name().is_some_and(|n| n == "release") {
-            cmd.arg("--release");
-        } else {
-            cmd.args(["--profile", "test"]);
-        }
-        let status = cmd.status().expect("running cargo build");
-        assert!(
-            status.success(),
-            "building grasp-server and graspctl failed"
-        );
-        dir
-    })
-}
-
-/// A running server process; killed on drop.
-struct Server {
-    child: Child,
-    grpc: SocketAddr,
-    admin: SocketAddr,
-}
-
-impl Server {
-    fn start(extra: &[&str]) -> Self {
-        let mut child = Command::new(bin_dir().join("grasp-server"))
-            .args([
-                "--listen",
-                "127.0.0.1:0",
-                "--metrics-listen",
-                "127.0.0.1:0",
-                "--log",
-                "warn",
-            ])
-            .args(extra)
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("starting grasp-server");
-        let mut line = String::new();
-        BufReader::new(child.stdout.take().expect("stdout"))
-            .read_line(&mut line)
-            .expect("reading the listening line");
-        let addr = |key: &str| -> SocketAddr {
-            line.split_whitespace()
-                .find_map(|w| w.strip_prefix(key))
-                .and_then(|a| a.parse().ok())
-                .unwrap_or_else(|| panic!("no {key} in {line:?}"))
-        };
-        Self {
-            grpc: addr("grpc="),
-            admin: addr("admin="),
-            child,
-        }
-    }
-
-    fn endpoint(&self) -> String {
-        format!("http://{}", self.grpc)
-    }
-
-    async fn client(&self) -> GraspClient {
-        let config = ClientConfig {
-            endpoints: vec![self.endpoint()],
-            ..ClientConfig::default()
-        };
-        GraspClient::connect(&config).await.expect("connecting")
-    }
-
-    fn terminate(&self) {
-        let ok = Command::new("kill")
-            .args(["-TERM", &self.child.id().to_string()])
-            .status()
-            .expect("kill");
-        assert!(ok.success());
-    }
-
-    /// Waits (bounded) for the process to exit, returning whether it exited cleanly.
-    fn wait_exit(&mut self, limit: Duration) -> bool {
-        let start = Instant::now();
-        while start.elapsed() < limit {
-            if let Some(status) = self.child.try_wait().expect("try_wait") {
-                return status.success();
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        panic!("server did not exit within {limit:?}");
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 /// One part in the simulated bin, scanned by both cameras: a real sim scene, merged cloud
 /// with normals, base frame.
@@ -165,34 +52,6 @@ fn sim_cloud() -> &'static PointCloud {
             .cloud
             .crop(&inside)
     })
-}
-
-/// A small exact pin (for the load and bad-input tests, where the plan itself is not the point).
-fn pin_cloud() -> PointCloud {
-    let pin = grasp_planner::synthetic::cylinder(0.01, 0.08, 0.002, false);
-    let down = grasp_planner::math::Pose::from_parts(
-        nalgebra::Translation3::new(0.0, 0.0, 0.0),
-        nalgebra::UnitQuaternion::identity(),
-    );
-    grasp_planner::synthetic::transformed(&pin, &down)
-}
-
-fn plan_request(
-    cloud: &PointCloud,
-    max_grasps: u32,
-    max_isf_runs: u32,
-    seed: u64,
-) -> v1::PlanGraspsRequest {
-    v1::PlanGraspsRequest {
-        cloud: Some(convert::encode_cloud(cloud, "base")),
-        gripper: Some(v1::GripperRef {
-            source: Some(v1::gripper_ref::Source::Name("default".into())),
-        }),
-        max_grasps,
-        max_isf_runs,
-        seed,
-        ..Default::default()
-    }
 }
 
 fn tmp(name: &str) -> PathBuf {

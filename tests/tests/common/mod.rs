@@ -1,0 +1,178 @@
+//! The fixture the end-to-end tests share: the real `grasp-server` binary, built by cargo
+//! and started on loopback, and the small synthetic pin they plan on.
+
+// Each test binary (`e2e`, `failover`) uses its own part of the fixture.
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use grasp_client::{ClientConfig, GraspClient};
+use grasp_planner::PointCloud;
+use grasp_proto::{convert, v1};
+
+/// Where cargo put this profile's binaries (`target/debug`), building the two we run.
+pub fn bin_dir() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let exe = std::env::current_exe().expect("test executable path");
+        let dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("target/<profile>")
+            .to_path_buf();
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let mut cmd = Command::new(cargo);
+        cmd.args([
+            "build",
+            "-p",
+            "grasp-server",
+            "-p",
+            "grasp-client",
+            "--bins",
+        ]);
+        // The test profile (optimised planner, same target/debug folder) unless the tests
+        // themselves run in release.
+        if dir.file_name().is_some_and(|n| n == "release") {
+            cmd.arg("--release");
+        } else {
+            cmd.args(["--profile", "test"]);
+        }
+        let status = cmd.status().expect("running cargo build");
+        assert!(
+            status.success(),
+            "building grasp-server and graspctl failed"
+        );
+        dir
+    })
+}
+
+/// A running server process; killed on drop.
+pub struct Server {
+    child: Child,
+    /// The gRPC address it listens on.
+    pub grpc: SocketAddr,
+    /// The admin (HTTP) address it listens on.
+    pub admin: SocketAddr,
+}
+
+impl Server {
+    /// Starts a server on a free loopback port, with `extra` flags.
+    pub fn start(extra: &[&str]) -> Self {
+        Self::start_on("127.0.0.1:0", extra)
+    }
+
+    /// Starts a server listening for gRPC on `listen` (a replica back on its old port).
+    pub fn start_on(listen: &str, extra: &[&str]) -> Self {
+        let mut child = Command::new(bin_dir().join("grasp-server"))
+            .args([
+                "--listen",
+                listen,
+                "--metrics-listen",
+                "127.0.0.1:0",
+                "--log",
+                "warn",
+            ])
+            .args(extra)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("starting grasp-server");
+        let mut line = String::new();
+        BufReader::new(child.stdout.take().expect("stdout"))
+            .read_line(&mut line)
+            .expect("reading the listening line");
+        let addr = |key: &str| -> SocketAddr {
+            line.split_whitespace()
+                .find_map(|w| w.strip_prefix(key))
+                .and_then(|a| a.parse().ok())
+                .unwrap_or_else(|| panic!("no {key} in {line:?}"))
+        };
+        Self {
+            grpc: addr("grpc="),
+            admin: addr("admin="),
+            child,
+        }
+    }
+
+    /// `http://` and the gRPC address.
+    pub fn endpoint(&self) -> String {
+        format!("http://{}", self.grpc)
+    }
+
+    /// A client of this server alone.
+    pub async fn client(&self) -> GraspClient {
+        let config = ClientConfig {
+            endpoints: vec![self.endpoint()],
+            ..ClientConfig::default()
+        };
+        GraspClient::connect(&config).await.expect("connecting")
+    }
+
+    /// Sends SIGTERM: the server drains and exits.
+    pub fn terminate(&self) {
+        let ok = Command::new("kill")
+            .args(["-TERM", &self.child.id().to_string()])
+            .status()
+            .expect("kill");
+        assert!(ok.success());
+    }
+
+    /// Sends SIGKILL and reaps the process: a replica lost without notice.
+    pub fn kill(&mut self) {
+        self.child.kill().expect("SIGKILL");
+        self.child.wait().expect("reaping the server");
+    }
+
+    /// Waits (bounded) for the process to exit, returning whether it exited cleanly.
+    pub fn wait_exit(&mut self, limit: Duration) -> bool {
+        let start = Instant::now();
+        while start.elapsed() < limit {
+            if let Some(status) = self.child.try_wait().expect("try_wait") {
+                return status.success();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        panic!("server did not exit within {limit:?}");
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A small exact pin (for the load and bad-input tests, where the plan itself is not the point).
+pub fn pin_cloud() -> PointCloud {
+    let pin = grasp_planner::synthetic::cylinder(0.01, 0.08, 0.002, false);
+    let down = grasp_planner::math::Pose::from_parts(
+        nalgebra::Translation3::new(0.0, 0.0, 0.0),
+        nalgebra::UnitQuaternion::identity(),
+    );
+    grasp_planner::synthetic::transformed(&pin, &down)
+}
+
+/// A plan of `cloud` with the default gripper.
+pub fn plan_request(
+    cloud: &PointCloud,
+    max_grasps: u32,
+    max_isf_runs: u32,
+    seed: u64,
+) -> v1::PlanGraspsRequest {
+    v1::PlanGraspsRequest {
+        cloud: Some(convert::encode_cloud(cloud, "base")),
+        gripper: Some(v1::GripperRef {
+            source: Some(v1::gripper_ref::Source::Name("default".into())),
+        }),
+        max_grasps,
+        max_isf_runs,
+        seed,
+        ..Default::default()
+    }
+}
