@@ -486,7 +486,9 @@ async fn raw_call(
     frame.push(0);
     frame.extend_from_slice(&u32::try_from(body.len()).unwrap().to_be_bytes());
     frame.extend_from_slice(&body);
-    send.send_data(bytes::Bytes::from(frame), true).unwrap();
+    // A server may answer on the headers alone (an expired deadline) and close the stream
+    // before the body goes out; sending then fails, and the answer is what is checked.
+    let _ = send.send_data(bytes::Bytes::from(frame), true);
     let reply = tokio::time::timeout(Duration::from_secs(10), reply)
         .await
         .expect("a reply")
