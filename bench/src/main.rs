@@ -3,6 +3,7 @@
 
 mod isf;
 mod plan_cmd;
+mod replicas;
 mod serve;
 
 use clap::{Parser, Subcommand};
@@ -24,8 +25,12 @@ enum Command {
     /// The planning pipeline on simulated single/light/heavy scenes, with physics lift tests.
     Plan(plan_cmd::Args),
     /// End-to-end `PlanGrasps` latency over gRPC on loopback for heavy scenes, and the
-    /// decode + KD-tree floor measured in the same run.
+    /// decode + KD-tree floor measured in the same run; with `--replicas N`, throughput with
+    /// 1 and N replica processes through the balancing client.
     Serve(serve::Args),
+    /// One replica process of `serve --replicas` (serves until stdin closes).
+    #[command(hide = true)]
+    Replica,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -33,5 +38,6 @@ fn main() -> anyhow::Result<()> {
         Command::Isf(args) => isf::run(&args),
         Command::Plan(args) => plan_cmd::run(&args),
         Command::Serve(args) => serve::run(&args),
+        Command::Replica => replicas::serve_replica(),
     }
 }

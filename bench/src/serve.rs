@@ -1,7 +1,8 @@
 //! The `serve` benchmark: end-to-end `PlanGrasps` latency over gRPC on loopback (client
 //! encode → server decode, normals check, KD-tree, plan → reply decode) on simulated
 //! `heavy` scenes of the default gripper's part, and, in the same run, the floor: decoding the request bytes into a cloud
-//! and building its KD-tree, with no planning and no network.
+//! and building its KD-tree, with no planning and no network. With `--replicas N`, throughput
+//! through the balancing client instead (`replicas.rs`).
 
 use std::time::{Duration, Instant};
 
@@ -29,6 +30,13 @@ pub struct Args {
     /// Grasps wanted per plan.
     #[arg(long, default_value_t = 10)]
     n: u32,
+    /// Instead of latency: throughput through the balancing client with 1 and with this many
+    /// replica processes on this machine (`--scenes` x `--calls` plans each).
+    #[arg(long)]
+    replicas: Option<usize>,
+    /// With `--replicas`: plans in flight at once.
+    #[arg(long, default_value_t = 4)]
+    callers: usize,
 }
 
 #[derive(Serialize)]
@@ -52,24 +60,19 @@ struct Report {
     threads: usize,
 }
 
-fn percentile(v: &mut [f64], q: f64) -> f64 {
+/// The `q` quantile (0–1) of `v`, nearest rank; sorts `v`.
+pub(crate) fn percentile(v: &mut [f64], q: f64) -> f64 {
     v.sort_by(f64::total_cmp);
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
-fn ms(d: Duration) -> f64 {
+/// Milliseconds.
+pub(crate) fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-#[expect(
-    clippy::too_many_lines,
-    reason = "one measurement from server start to report, its steps in order"
-)]
-pub fn run(args: &Args) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        args.scenes > 0 && args.calls > 0 && args.n > 0,
-        "--scenes, --calls and --n must be at least 1"
-    );
+/// The plan requests of heavy scenes seeds 1..=`args.scenes`, and their point counts.
+fn heavy_requests(args: &Args) -> anyhow::Result<(Vec<v1::PlanGraspsRequest>, Vec<f64>)> {
     let mut requests = Vec::new();
     let mut points = Vec::new();
     let parts = default_parts();
@@ -98,6 +101,27 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             }),
             ..Default::default()
         });
+    }
+    Ok((requests, points))
+}
+
+#[expect(
+    clippy::too_many_lines,
+    reason = "one measurement from server start to report, its steps in order"
+)]
+pub fn run(args: &Args) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        args.scenes > 0 && args.calls > 0 && args.n > 0,
+        "--scenes, --calls and --n must be at least 1"
+    );
+    let (requests, mut points) = heavy_requests(args)?;
+    if let Some(replicas) = args.replicas {
+        anyhow::ensure!(
+            replicas > 0 && args.callers > 0,
+            "--replicas and --callers must be at least 1"
+        );
+        let plans = usize::try_from(args.scenes)? * args.calls;
+        return crate::replicas::run(&requests, replicas, args.callers, plans, args.json);
     }
 
     // The floor: request bytes → message → cloud → KD-tree, what every call must pay.
