@@ -7,10 +7,10 @@
 //! It depends on the planner only for its data types (clouds, gripper specs), never the
 //! other way round.
 
-pub mod balance;
+mod balance;
 pub mod cloud_file;
 pub mod render;
-pub mod target;
+mod target;
 
 use std::pin::Pin;
 use std::sync::{Arc, Mutex};
