@@ -139,16 +139,7 @@ fn contradictions_name_the_field() {
 fn mesh_surfaces_are_sampled_with_outward_normals() {
     let mut spec = default_spec();
     // A 16 x 16 mm square pad at x = +10 mm facing -x, as two triangles.
-    let pad = MeshSpec {
-        vertices_m: vec![
-            [0.01, -0.008, -0.008],
-            [0.01, 0.008, -0.008],
-            [0.01, 0.008, 0.008],
-            [0.01, -0.008, 0.008],
-        ],
-        triangles: vec![[0, 2, 1], [0, 3, 2]],
-        spacing_m: 0.001,
-    };
+    let pad = pad(0.001);
     spec.fingers[1].surface = SurfaceSpec {
         mesh: Some(pad.clone()),
         ..SurfaceSpec::default()

@@ -292,7 +292,23 @@ impl GraspService {
     }
 }
 
-type GraspStream = tokio_stream::wrappers::ReceiverStream<Result<v1::StreamGraspsResponse, Status>>;
+/// The reply stream of `StreamGrasps`; dropping it (the call ended or the client went away)
+/// stops the plan.
+pub struct GraspStream {
+    inner: tokio_stream::wrappers::ReceiverStream<Result<v1::StreamGraspsResponse, Status>>,
+    _cancel: CancelOnDrop,
+}
+
+impl tokio_stream::Stream for GraspStream {
+    type Item = Result<v1::StreamGraspsResponse, Status>;
+
+    fn poll_next(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Self::Item>> {
+        std::pin::Pin::new(&mut self.inner).poll_next(cx)
+    }
+}
 
 #[tonic::async_trait]
 impl GraspPlanner for GraspService {
@@ -320,13 +336,9 @@ impl GraspPlanner for GraspService {
     ) -> Result<Response<Self::StreamGraspsStream>, Status> {
         let job = self.shared.admit(request).await?;
         let (tx, rx) = tokio::sync::mpsc::channel(STREAM_BUFFER);
-        // The client going away closes the channel: stop planning then, not only when the
-        // next grasp fails to send.
-        let (closed, cancel) = (tx.clone(), job.cancel.clone());
-        tokio::spawn(async move {
-            closed.closed().await;
-            cancel.cancel();
-        });
+        // The client going away drops the reply stream: stop planning then, not only when
+        // the next grasp fails to send.
+        let cancel = CancelOnDrop(job.cancel.clone());
         let shared = self.shared.clone();
         tokio::task::spawn_blocking(move || {
             let mut found = 0usize;
@@ -344,9 +356,10 @@ impl GraspPlanner for GraspService {
                 .map_err(Status::from);
             let _ = tx.blocking_send(last);
         });
-        Ok(Response::new(tokio_stream::wrappers::ReceiverStream::new(
-            rx,
-        )))
+        Ok(Response::new(GraspStream {
+            inner: tokio_stream::wrappers::ReceiverStream::new(rx),
+            _cancel: cancel,
+        }))
     }
 
     async fn validate_gripper(

@@ -13,8 +13,8 @@ mod common;
 
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
-use std::path::PathBuf;
-use std::process::Command;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
@@ -316,23 +316,7 @@ async fn health_turns_not_serving_on_sigterm_and_the_server_exits() {
 
 /// A minimal HTTP/1.1 GET (the admin port speaks HTTP/1.1): status code and body.
 fn http_get(addr: SocketAddr, path: &str) -> (u16, String) {
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2)).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nConnection: close\r\n\r\n"
-    )
-    .unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
-    let code = text
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    let body = text
-        .split_once("\r\n\r\n")
-        .map_or(String::new(), |(_, b)| b.to_owned());
+    let (code, _, body) = http_get_accept(addr, path, "*/*");
     (code, body)
 }
 
@@ -1183,4 +1167,41 @@ async fn metrics_speak_the_classic_format_when_asked() {
             String::from_utf8_lossy(&out.stderr)
         );
     }
+}
+
+/// A streaming client that goes away stops its plan too (the reply stream's drop cancels it),
+/// and a stream that runs to its end closes (the cancel hook holds no sender open).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_dropped_stream_frees_its_slot_and_a_finished_one_ends() {
+    let server = Server::start(&["--max-concurrent-plans", "1", "--max-queued-plans", "0"]);
+    let client = server.client().await.with_deadline(Duration::from_secs(30));
+    let finished = tokio::time::timeout(Duration::from_secs(20), async {
+        let mut stream = client
+            .stream(plan_request(&pin_cloud(), 2, 50, 0))
+            .await
+            .unwrap();
+        let mut messages = 0;
+        while stream.message().await.unwrap().is_some() {
+            messages += 1;
+        }
+        messages
+    })
+    .await
+    .expect("a finished stream ends");
+    assert!(finished >= 1);
+    let mut stream = client.stream(endless_plan()).await.unwrap();
+    // The first grasp arrives; then the client goes away.
+    assert!(stream.message().await.unwrap().is_some());
+    drop(stream);
+    assert_eq!(
+        wait_for_metric(
+            &server,
+            "grasp_plans_in_flight",
+            &[],
+            0.0,
+            Duration::from_secs(5)
+        ),
+        Some(0.0),
+        "the slot was freed"
+    );
 }
