@@ -288,7 +288,7 @@ pub fn classify(status: &Status) -> (Option<Verdict>, bool) {
 }
 
 /// Whether tonic's own deadline enforcement (`TimeoutExpired`) made this status.
-fn is_local_timeout(status: &Status) -> bool {
+pub(crate) fn is_local_timeout(status: &Status) -> bool {
     let mut source = status.source();
     while let Some(err) = source {
         if err.is::<tonic::TimeoutExpired>() {

@@ -52,9 +52,11 @@ pub enum ClientError {
         /// The last error.
         last: String,
     },
-    /// The server answered with an error status (after the retries, when it may be retried).
+    /// The server answered with an error status (after the retries, when it may be retried),
+    /// or the call's deadline passed first (`DEADLINE_EXCEEDED`, whichever side noticed).
+    /// Not a `source`: the message says it all, once.
     #[error("{}: {}", grasp_code_name(.0.code()), .0.message())]
-    Status(#[from] tonic::Status),
+    Status(tonic::Status),
     /// A gripper file does not parse.
     #[error("gripper file {path}: {why}")]
     GripperFile {
@@ -63,6 +65,20 @@ pub enum ClientError {
         /// What is wrong.
         why: String,
     },
+}
+
+impl From<tonic::Status> for ClientError {
+    /// tonic reports its own deadline enforcement as `CANCELLED: Timeout expired`; a caller
+    /// (and a person reading `graspctl`'s error) needs to see that the deadline passed.
+    fn from(status: tonic::Status) -> Self {
+        if balance::is_local_timeout(&status) {
+            Self::Status(tonic::Status::deadline_exceeded(
+                "the call's deadline passed before the server answered",
+            ))
+        } else {
+            Self::Status(status)
+        }
+    }
 }
 
 fn grasp_code_name(code: tonic::Code) -> String {
@@ -431,5 +447,26 @@ pub fn gripper_arg(arg: &str) -> Result<v1::GripperRef, ClientError> {
         Ok(v1::GripperRef {
             source: Some(Source::Name(arg.to_owned())),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Regression: graspctl reported a deadline as "Cancelled: Timeout expired".
+    #[test]
+    fn a_local_timeout_reads_as_deadline_exceeded_and_other_statuses_pass_through() {
+        let mut timeout = tonic::Status::cancelled("Timeout expired");
+        timeout.set_source(Arc::new(tonic::TimeoutExpired(())));
+        let ClientError::Status(s) = ClientError::from(timeout) else {
+            panic!("not a status")
+        };
+        assert_eq!(s.code(), tonic::Code::DeadlineExceeded);
+        let sent = ClientError::from(tonic::Status::cancelled("the client went away"));
+        assert!(matches!(sent, ClientError::Status(ref s) if s.code() == tonic::Code::Cancelled));
+        // The status is the whole message: no source to print it a second time.
+        assert!(std::error::Error::source(&sent).is_none());
+        assert_eq!(sent.to_string(), "Cancelled: the client went away");
     }
 }

@@ -123,6 +123,8 @@ async fn check_matches_in_process(server: &Server, cloud: &PointCloud, name: &st
     );
     let json: serde_json::Value =
         serde_json::from_slice(&out.stdout).expect("graspctl --json prints JSON");
+    // Regression: the frame was the file's path; it is the frame the points are in.
+    assert_eq!(json["frame_id"], "base");
     let grasps = json["grasps"].as_array().expect("grasps");
     assert_eq!(grasps.len(), expected.grasps.len());
     for (got, want) in grasps.iter().zip(&expected.grasps) {
@@ -695,11 +697,33 @@ async fn bad_inputs_get_the_right_status_and_the_server_keeps_serving() {
     let (code, text) = validate(&spec);
     assert_eq!(code, Some(2), "{text}");
     assert!(
-        text.starts_with("invalid: gripper.spec: width limits"),
+        text.starts_with("invalid: ") && text.contains("width limits"),
         "{text}"
     );
     spec.d_max_m = 0.05;
     assert_eq!(validate(&spec).0, Some(0));
+    // Regression: an error's status was printed twice (once as the error, once as its
+    // source).
+    let unknown = graspctl(&server, &["validate", "no-such"]);
+    let unknown_err = String::from_utf8_lossy(&unknown.stderr);
+    assert!(!unknown.status.success());
+    assert_eq!(unknown_err.matches("no-such").count(), 1, "{unknown_err}");
+    // A file is validated locally: no server needed (a closed port here).
+    let path = tmp("local-validate.toml");
+    spec.d_max_m = 0.001;
+    std::fs::write(&path, toml::to_string(&spec).unwrap()).unwrap();
+    let out = Command::new(bin_dir().join("graspctl"))
+        .args([
+            "--endpoint",
+            "http://127.0.0.1:9",
+            "validate",
+            path.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_file(&path);
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    spec.d_max_m = 0.05;
     let out = graspctl(&server, &["grippers"]);
     assert!(String::from_utf8_lossy(&out.stdout).contains("flat"));
     // Still serving.
@@ -946,11 +970,10 @@ async fn preparing_a_cloud_obeys_the_deadline_and_the_neighbour_cap() {
     let started = Instant::now();
     let result = client.clone().with_deadline(deadline).plan(request).await;
     let err = result.expect_err("planned 400k points with normals in 150 ms");
-    // The server answers DEADLINE_EXCEEDED; when its answer is later than the client's own
-    // timer (the KD-tree build is not interruptible), the client reports its timeout.
+    // The server answers DEADLINE_EXCEEDED, or the client's own timer fires first (the
+    // KD-tree build is not interruptible) and says the same.
     assert!(
-        matches!(err, grasp_client::ClientError::Status(ref s)
-            if matches!(s.code(), Code::DeadlineExceeded | Code::Cancelled)),
+        matches!(err, grasp_client::ClientError::Status(ref s) if s.code() == Code::DeadlineExceeded),
         "{err}"
     );
     assert_eq!(

@@ -70,10 +70,14 @@ enum Command {
         /// Draw the grasps over a top view of the cloud into this PNG.
         #[arg(long)]
         png: Option<PathBuf>,
+        /// Name of the frame the cloud's points are in; the reply's poses are in it too.
+        #[arg(long, default_value = "base")]
+        frame: String,
     },
     /// List the server's grippers.
     Grippers,
-    /// Validate a gripper TOML file (or a catalogue name) on the server.
+    /// Validate a gripper: a TOML file here, with the validator the server runs (no server
+    /// needed), or a catalogue name on the server.
     Validate {
         /// The file or name.
         gripper: String,
@@ -117,6 +121,11 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         cli.deadline_s.is_finite() && cli.deadline_s > 0.0,
         "--deadline-s must be a positive number of seconds"
     );
+    if let Command::Validate { gripper } = &cli.command
+        && is_gripper_file(gripper)
+    {
+        return validate_file(gripper, cli.json);
+    }
     let config = ClientConfig {
         endpoints: cli.endpoints.clone(),
         deadline: Duration::from_secs_f64(cli.deadline_s),
@@ -132,15 +141,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             max_isf_runs,
             bin,
             png,
+            frame,
         } => {
             let points = cloud_file::read_cloud(&cloud)
                 .with_context(|| format!("reading {}", cloud.display()))?;
             anyhow::ensure!(!points.is_empty(), "{}: no finite points", cloud.display());
             let request = v1::PlanGraspsRequest {
-                cloud: Some(grasp_proto::convert::encode_cloud(
-                    &points,
-                    &cloud.display().to_string(),
-                )),
+                cloud: Some(grasp_proto::convert::encode_cloud(&points, &frame)),
                 gripper: Some(gripper_arg(&gripper)?),
                 max_grasps: n,
                 seed,
@@ -239,6 +246,51 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Whether a `validate` argument names a file rather than a catalogue gripper (the rule
+/// `gripper_arg` follows).
+fn is_gripper_file(arg: &str) -> bool {
+    let path = std::path::Path::new(arg);
+    path.extension().is_some_and(|e| e == "toml") || path.is_file()
+}
+
+/// `graspctl validate FILE.toml`: the server's own validator, run here. Exit code 0 when
+/// valid, 2 when not (as for a server's answer).
+fn validate_file(path: &str, json_out: bool) -> anyhow::Result<ExitCode> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("reading {path}"))?;
+    let result = grasp_planner::Gripper::from_toml(&text);
+    if json_out {
+        let (valid, error, info) = match &result {
+            Ok(g) => (
+                true,
+                String::new(),
+                Some(info_json(&grasp_proto::convert::gripper_info(g, false))),
+            ),
+            Err(e) => (false, e.to_string(), None),
+        };
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&json!({ "valid": valid, "error": error, "info": info }))?
+        );
+    } else {
+        match &result {
+            Ok(g) => println!(
+                "valid: {} ({} fingers, {} surface points, width {:.1}-{:.1} mm)",
+                g.name(),
+                g.fingers().len(),
+                g.surface().len(),
+                g.d_min_m() * 1e3,
+                g.d_max_m() * 1e3
+            ),
+            Err(e) => println!("invalid: {e}"),
+        }
+    }
+    Ok(if result.is_ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(2)
+    })
 }
 
 fn parse_bin(text: &str) -> Result<[f64; 7], String> {
