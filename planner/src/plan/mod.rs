@@ -213,11 +213,15 @@ pub fn plan_with_explorer<E: Explorer>(
     };
     let mut grasps = GraspSet::new(gripper);
     let mut proposals = Vec::with_capacity(request.batch_size);
+    // The last batch's wall time: the next is not started when, at that pace, it would end
+    // past the time budget.
+    let mut last_batch_s = 0.0;
     let search_start = Instant::now();
     stats.stop = loop {
-        if let Some(stop) = budget_spent(request, &stats, grasps.len(), t0, cancel) {
+        if let Some(stop) = budget_spent(request, &stats, grasps.len(), t0, last_batch_s, cancel) {
             break stop;
         }
+        let batch_start = Instant::now();
         // Propose a batch.
         let t = Instant::now();
         let count = request
@@ -235,6 +239,7 @@ pub fn plan_with_explorer<E: Explorer>(
             .par_iter()
             .map(|p| evaluator.evaluate(p))
             .collect();
+        last_batch_s = batch_start.elapsed().as_secs_f64();
         // Record.
         let mut stop = None;
         for (proposal, evaluated) in proposals.iter().zip(outcomes) {
@@ -282,6 +287,7 @@ fn budget_spent(
     stats: &PlanStats,
     grasps: usize,
     t0: Instant,
+    last_batch_s: Real,
     cancel: &Cancel,
 ) -> Option<PlanStop> {
     if let Some(why) = cancel.check() {
@@ -295,7 +301,7 @@ fn budget_spent(
         Some(PlanStop::RunBudget)
     } else if request
         .time_budget_s
-        .is_some_and(|b| t0.elapsed().as_secs_f64() >= b)
+        .is_some_and(|b| t0.elapsed().as_secs_f64() + last_batch_s >= b)
     {
         Some(PlanStop::TimeBudget)
     } else {

@@ -59,7 +59,8 @@ pub struct PlanRequest {
     pub region: Option<Aabb>,
     /// Grasps wanted (N ≥ 1); planning stops once this many distinct grasps are found.
     pub max_grasps: usize,
-    /// Time budget, seconds; `None` = none.
+    /// Time budget, seconds; `None` = none. A batch is not started when, at the last batch's
+    /// pace, it would end past the budget.
     pub time_budget_s: Option<Real>,
     /// Run budget: at most this many ISF runs.
     pub max_isf_runs: usize,
