@@ -641,8 +641,49 @@ def exposition_names(text: str) -> set[str]:
     return names
 
 
+def grpc_health_check(grpc: str) -> int:
+    """One unary `grpc.health.v1.Health/Check` over HTTP/2 with prior knowledge (what a gRPC
+    client sends); returns its `grpc-status`. The per-RPC series (`grpc_server_handled_total`,
+    `grpc_server_handling_seconds`) exist only after a call."""
+    import socket
+
+    import h2.config
+    import h2.connection
+    import h2.events
+
+    host, port = grpc.rsplit(":", 1)
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        conn = h2.connection.H2Connection(h2.config.H2Configuration(client_side=True))
+        conn.initiate_connection()
+        stream = conn.get_next_available_stream_id()
+        conn.send_headers(stream, [
+            (":method", "POST"), (":scheme", "http"), (":path", "/grpc.health.v1.Health/Check"),
+            (":authority", grpc), ("content-type", "application/grpc"), ("te", "trailers"),
+        ])
+        # An empty HealthCheckRequest: the 5-byte length prefix of a zero-length message.
+        conn.send_data(stream, b"\x00\x00\x00\x00\x00", end_stream=True)
+        sock.sendall(conn.data_to_send())
+        status = None
+        while status is None:
+            data = sock.recv(65536)
+            if not data:
+                break
+            for event in conn.receive_data(data):
+                if isinstance(event, (h2.events.ResponseReceived, h2.events.TrailersReceived)):
+                    headers = {k.decode() if isinstance(k, bytes) else k:
+                               v.decode() if isinstance(v, bytes) else v for k, v in event.headers}
+                    if "grpc-status" in headers:
+                        status = int(headers["grpc-status"])
+                elif isinstance(event, h2.events.DataReceived):
+                    conn.acknowledge_received_data(event.flow_controlled_length, event.stream_id)
+            sock.sendall(conn.data_to_send())
+        assert status is not None, "no grpc-status from the health check"
+        return status
+
+
 def start_server(binary: str, grippers_dir: Path) -> tuple[subprocess.Popen, str]:
-    """Starts grasp-server on loopback ports; returns it and its admin address."""
+    """Starts grasp-server on loopback ports; returns it and its admin address, after one
+    gRPC call (see `grpc_health_check`)."""
     proc = subprocess.Popen(
         [binary, "--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0",
          "--grippers-dir", str(grippers_dir), "--log-format", "json", "--log", "info"],
@@ -654,9 +695,11 @@ def start_server(binary: str, grippers_dir: Path) -> tuple[subprocess.Popen, str
         pytest.fail("grasp-server printed no `listening` line within 60 s")
     line = proc.stdout.readline()
     m = re.search(r"admin=(\S+)", line)
-    if not m:
+    g = re.search(r"grpc=(\S+)", line)
+    if not (m and g):
         proc.kill()
         pytest.fail(f"grasp-server did not start: {line!r} {proc.stderr.read()}")
+    assert grpc_health_check(g.group(1)) == 0
     return proc, m.group(1)
 
 
