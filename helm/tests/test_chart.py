@@ -522,7 +522,7 @@ def test_dashboard_panels_are_laid_out_and_use_the_datasource_variable():
     assert len({p["id"] for p in DASHBOARD["panels"]}) == len(DASHBOARD["panels"])
     titles = {p["title"] for p in DASHBOARD["panels"]}
     for wanted in ("Requests by status code", "Plan call latency", "Prepare vs the rest of the call",
-                   "ISF runs per plan", "Grasps per plan", "Shed plans", "Plans in flight",
+                   "ISF runs per plan", "Grasps per plan", "Shed plans", "Plans in flight and queued",
                    "Requests by pod"):
         assert wanted in titles
 
