@@ -3,6 +3,7 @@
 //! `normal_x normal_y normal_z`). Points with a non-finite coordinate (a sensor's missing
 //! pixels) are dropped; normals are kept only if every kept point has a unit one.
 
+use std::io::Seek as _;
 use std::path::Path;
 
 use grasp_planner::PointCloud;
@@ -74,12 +75,20 @@ fn read_ply(path: &Path, name: &str) -> Result<Rows, CloudFileError> {
         why,
     };
     let file = std::fs::File::open(path).map_err(|e| read(e.to_string()))?;
-    let mut reader = std::io::BufReader::new(file);
-    let ply = Parser::<DefaultElement>::new()
-        .read_ply(&mut reader)
+    let meta = file.metadata().map_err(|e| read(e.to_string()))?;
+    let mut reader = ply_rs_bw::parser::Reader::new(std::io::BufReader::new(file));
+    let parser = Parser::<DefaultElement>::new();
+    let header = parser
+        .read_header(&mut reader)
         .map_err(|e| read(e.to_string()))?;
-    let vertices = ply
-        .payload
+    // Only a regular file has a size to check against (a pipe is read as it comes).
+    if meta.is_file() {
+        check_ply_claims(&header, meta.len()).map_err(read)?;
+    }
+    let payload = parser
+        .read_payload(&mut reader, &header)
+        .map_err(|e| read(e.to_string()))?;
+    let vertices = payload
         .get("vertex")
         .ok_or_else(|| read("no vertex element".into()))?;
     let value = |e: &DefaultElement, key: &str| -> Option<f32> {
@@ -117,12 +126,22 @@ fn read_pcd(path: &Path, name: &str) -> Result<Rows, CloudFileError> {
         path: name.to_owned(),
         why,
     };
-    let reader = pcd_rs::DynReader::open(path).map_err(|e| read(e.to_string()))?;
+    let file = std::fs::File::open(path).map_err(|e| read(e.to_string()))?;
+    let meta = file.metadata().map_err(|e| read(e.to_string()))?;
+    let mut file = std::io::BufReader::new(file);
+    // Only a regular file has a size to check against, and can be read again from the start.
+    if meta.is_file() {
+        check_pcd_claims(&mut file, meta.len()).map_err(read)?;
+        file.rewind().map_err(|e| read(e.to_string()))?;
+    }
+    let reader = pcd_rs::DynReader::from_reader(file).map_err(|e| read(e.to_string()))?;
+    // Records leave out padding fields (`_`), so a field's index counts only the others.
     let fields: Vec<String> = reader
         .meta()
         .field_defs
         .fields
         .iter()
+        .filter(|f| f.name != "_")
         .map(|f| f.name.clone())
         .collect();
     let index = |k: &str| fields.iter().position(|f| f == k);
@@ -162,6 +181,152 @@ fn read_pcd(path: &Path, name: &str) -> Result<Rows, CloudFileError> {
         }
     }
     Ok((points, normals))
+}
+
+/// Checks the header's element counts against the file's size before the payload is read.
+/// The reader loops by the counts, and a binary element without properties reads nothing per
+/// record, so `element face 18446744073709551615` alone kept it appending empty records until
+/// memory ran out. Every record is taken to need at least a byte, which holds for any
+/// element with a property.
+fn check_ply_claims(header: &ply_rs_bw::ply::Header, file_len: u64) -> Result<(), String> {
+    let mut records = 0u128;
+    for element in header.elements.values() {
+        records = records.saturating_add(element.count as u128);
+        if records > u128::from(file_len) {
+            return Err(format!(
+                "element {} claims {} records, more than a {file_len}-byte file can hold",
+                element.name, element.count
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// The most bytes LZF expands one byte into: a 3-byte back reference copies 264.
+const LZF_MAX_EXPANSION: u64 = 88;
+
+/// What a PCD header claims, read as `pcd_rs` reads it (entries by their uppercased first
+/// word, the last of a repeated one winning, `COUNT` 0 meaning 1).
+struct PcdClaims {
+    data: String,
+    points: u64,
+    /// Bytes per record in binary (the sum of `SIZE` × `COUNT`).
+    record_bytes: u128,
+    /// Values per record in ASCII (the sum of `COUNT`).
+    record_values: u128,
+    /// Where the data starts, bytes from the start of the file.
+    data_start: u64,
+}
+
+/// The claims of the header `reader` starts with, or `None` where the header is malformed
+/// (then `pcd_rs` says what is wrong).
+fn pcd_claims(reader: &mut impl std::io::BufRead) -> Option<PcdClaims> {
+    let mut entries = std::collections::HashMap::<String, Vec<String>>::new();
+    let mut data_start = 0u64;
+    loop {
+        let mut line = Vec::new();
+        let n = reader.read_until(b'\n', &mut line).ok()?;
+        if n == 0 {
+            return None;
+        }
+        data_start += n as u64;
+        let line = String::from_utf8_lossy(&line);
+        let mut tokens = line.split('#').next()?.split_ascii_whitespace();
+        let Some(key) = tokens.next().map(str::to_ascii_uppercase) else {
+            continue;
+        };
+        let done = key == "DATA";
+        entries.insert(key, tokens.map(str::to_owned).collect());
+        if done {
+            break;
+        }
+    }
+    let numbers = |key: &str| -> Option<Vec<u64>> {
+        entries.get(key)?.iter().map(|t| t.parse().ok()).collect()
+    };
+    let sizes = numbers("SIZE")?;
+    let counts = match entries.get("COUNT") {
+        Some(_) => numbers("COUNT")?,
+        None => vec![1; sizes.len()],
+    };
+    if counts.len() != sizes.len() {
+        return None;
+    }
+    let (mut record_bytes, mut record_values) = (0u128, 0u128);
+    for (&size, &count) in sizes.iter().zip(&counts) {
+        let count = u128::from(count.max(1));
+        record_values = record_values.saturating_add(count);
+        record_bytes = record_bytes.saturating_add(u128::from(size).saturating_mul(count));
+    }
+    Some(PcdClaims {
+        data: entries.get("DATA")?.first()?.clone(),
+        points: *numbers("POINTS")?.first()?,
+        record_bytes,
+        record_values,
+        data_start,
+    })
+}
+
+/// Checks a PCD header's claims against the file's size before `pcd_rs` trusts them: it
+/// allocates the compressed and uncompressed sizes `binary_compressed` data states, indexes
+/// the decompressed data by `POINTS`, and sums `COUNT`s and allocates padding fields by
+/// them, so a file of a few bytes could otherwise make it allocate gigabytes or panic.
+fn check_pcd_claims(reader: &mut impl std::io::BufRead, file_len: u64) -> Result<(), String> {
+    let Some(claims) = pcd_claims(reader) else {
+        return Ok(());
+    };
+    let data_len = file_len.saturating_sub(claims.data_start);
+    let points = u128::from(claims.points);
+    match claims.data.as_str() {
+        "binary_compressed" => {
+            let mut sizes = [0u8; 8];
+            if reader.read_exact(&mut sizes).is_err() {
+                return Ok(());
+            }
+            let [c0, c1, c2, c3, u0, u1, u2, u3] = sizes;
+            let compressed = u64::from(u32::from_le_bytes([c0, c1, c2, c3]));
+            let uncompressed = u64::from(u32::from_le_bytes([u0, u1, u2, u3]));
+            let available = data_len.saturating_sub(8);
+            if compressed > available {
+                return Err(format!(
+                    "binary_compressed data claims {compressed} bytes, but the file holds {available} after its sizes"
+                ));
+            }
+            if uncompressed > LZF_MAX_EXPANSION * compressed {
+                return Err(format!(
+                    "binary_compressed data claims {uncompressed} bytes uncompressed, more than {compressed} bytes of LZF can hold"
+                ));
+            }
+            let needed = points.saturating_mul(claims.record_bytes);
+            if needed != u128::from(uncompressed) {
+                return Err(format!(
+                    "POINTS {points} of {} bytes each need {needed} bytes, but the binary_compressed data holds {uncompressed}",
+                    claims.record_bytes
+                ));
+            }
+        }
+        "binary" => {
+            let needed = points.saturating_mul(claims.record_bytes);
+            if needed > u128::from(data_len) {
+                return Err(format!(
+                    "POINTS {points} of {} bytes each need {needed} bytes, but the file holds {data_len} after its header",
+                    claims.record_bytes
+                ));
+            }
+        }
+        "ascii" => {
+            // Every ASCII value takes at least a character.
+            let needed = points.saturating_mul(claims.record_values);
+            if needed > u128::from(data_len) {
+                return Err(format!(
+                    "POINTS {points} of {} values each need at least {needed} bytes, but the file holds {data_len} after its header",
+                    claims.record_values
+                ));
+            }
+        }
+        _ => {}
+    }
+    Ok(())
 }
 
 /// Writes a cloud as binary little-endian PLY (`x y z` and `nx ny nz` when it has normals).

@@ -149,6 +149,17 @@ pub fn decode_cloud(
         .as_ref()
         .map_or(Ok(Vector3::zeros()), |v| vec3("cloud.viewpoint", v))?
         * f64::from(scale);
+    // The cloud's frame is float32: a finite double beyond its range would become infinite.
+    let viewpoint_m = viewpoint.cast::<f32>();
+    if !viewpoint_m.iter().all(|c| c.is_finite()) {
+        return Err(invalid(
+            "cloud.viewpoint",
+            format!(
+                "{:?} m is beyond float32's range (about 3.4e38)",
+                viewpoint.as_slice()
+            ),
+        ));
+    }
     let normal_neighbours = match msg.normal_neighbours {
         0 => DEFAULT_NORMAL_NEIGHBOURS,
         k => k as usize,
@@ -165,7 +176,7 @@ pub fn decode_cloud(
     Ok(DecodedCloud {
         cloud,
         frame_id: msg.frame_id.clone(),
-        viewpoint_m: Point3::from(viewpoint.cast::<f32>()),
+        viewpoint_m: Point3::from(viewpoint_m),
         normal_neighbours,
     })
 }

@@ -125,6 +125,19 @@ impl Mesh {
                 *c *= scale;
             }
         }
+        // Binary STL stores raw floats (NaN included), and scaling can overflow float32.
+        if let Some(v) = mesh
+            .vertices_m
+            .iter()
+            .find(|v| v.iter().any(|c| !c.is_finite()))
+        {
+            return Err(MeshError::Parse {
+                path: path.to_owned(),
+                why: format!(
+                    "a vertex is {v:?} after scaling by {scale}; coordinates must be finite"
+                ),
+            });
+        }
         Ok(mesh)
     }
 }
