@@ -275,28 +275,23 @@ impl PointCloud {
         }
         check_normal_neighbours(k)?;
         let k = k.min(self.len());
-        let chunks: Vec<Result<Vec<Vector3<f32>>, CloudError>> = self
-            .points
-            .par_chunks(NORMALS_CHUNK)
-            .map(|chunk| {
+        // Written in place, chunk by chunk: one allocation, however many chunks.
+        let mut normals = vec![Vector3::zeros(); self.len()];
+        normals
+            .par_chunks_mut(NORMALS_CHUNK)
+            .zip(self.points.par_chunks(NORMALS_CHUNK))
+            .try_for_each(|(out, chunk)| {
                 if let Some(why) = cancel.check() {
                     return Err(CloudError::Stopped(why));
                 }
-                Ok(chunk
-                    .iter()
-                    .map(|p| {
-                        let neighbours = index.nearest_n(p, k);
-                        let n = pca_normal(neighbours.iter().map(|&i| &self.points[i]));
-                        let to_view = viewpoint - p;
-                        if n.dot(&to_view) < 0.0 { -n } else { n }
-                    })
-                    .collect())
-            })
-            .collect();
-        let mut normals = Vec::with_capacity(self.len());
-        for chunk in chunks {
-            normals.extend(chunk?);
-        }
+                for (n_out, p) in out.iter_mut().zip(chunk) {
+                    let neighbours = index.nearest_n(p, k);
+                    let n = pca_normal(neighbours.iter().map(|&i| &self.points[i]));
+                    let to_view = viewpoint - p;
+                    *n_out = if n.dot(&to_view) < 0.0 { -n } else { n };
+                }
+                Ok(())
+            })?;
         self.normals = Some(normals);
         Ok(())
     }
