@@ -1,14 +1,15 @@
 //! What every `fuzz_*` test binary shares: a counting global allocator, the case count, and
 //! [`bounded`], which runs one decode and holds it to the three properties the fuzz tests
-//! check besides "never panics": it returns within [`TIME_BOUND`], its allocations peak
-//! below [`alloc_bound`] of its input, and it never hangs (a watchdog aborts the process
-//! with the input after [`HANG_LIMIT`], since a thread stuck in a loop cannot be stopped).
+//! check besides "never panics": it returns within [`time_bound`] of its input, its
+//! allocations peak below [`alloc_bound`] of it, and it never hangs (a watchdog aborts the process
+//! with the input [`HANG_MARGIN`] past its time bound, since a thread stuck in a loop cannot be stopped).
 //!
 //! The crates' `tests/fuzz_*.rs` include this file by path, so that every decoder is held to
 //! the same bounds; it uses only `std` and `proptest`.
 //!
-//! `GRASP_FUZZ_CASES=N` sets the cases per property for a long run; CI runs each file's
-//! default.
+//! `GRASP_FUZZ_CASES=N` sets the cases per property for a long run, and `GRASP_FUZZ_SEED=S`
+//! another seed for the case generator; without them every run draws the same cases, so
+//! that a test run is repeatable and a failure in CI fails the same way here.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -18,12 +19,21 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Mutex, OnceLock, PoisonError};
 use std::time::{Duration, Instant};
 
-/// The longest one decode may take, even unoptimised: an input the size of a fuzz case
-/// that takes longer is doing work out of proportion to its bytes.
-pub const TIME_BOUND: Duration = Duration::from_secs(1);
+/// The longest one decode may take, even unoptimised on a busy machine: one second plus
+/// 50 ns per input byte (20 MB/s, some fifty times slower than protobuf decoding runs in the
+/// test profile), so that time follows the bytes actually present. A decoder that takes
+/// longer is doing work out of proportion to its input.
+#[must_use]
+pub fn time_bound(input_len: usize) -> Duration {
+    Duration::from_secs(1)
+        + Duration::from_nanos(50).saturating_mul(input_len.try_into().unwrap_or(u32::MAX))
+}
 
-/// A case still running after this long is taken to hang.
-pub const HANG_LIMIT: Duration = Duration::from_secs(15);
+/// The case generator's seed when `GRASP_FUZZ_SEED` is unset.
+const DEFAULT_SEED: u64 = 0x6772_6173_705f_667a;
+
+/// A case still running this long past its [`time_bound`] is taken to hang.
+pub const HANG_MARGIN: Duration = Duration::from_secs(15);
 
 /// How much one decode may allocate (the peak of its live heap bytes over the start):
 /// 64 MiB plus 64 bytes per input byte, so that memory follows the data actually present
@@ -34,21 +44,31 @@ pub fn alloc_bound(input_len: usize) -> usize {
 }
 
 /// Proptest's configuration for the fuzz properties: `default_cases` per property, or
-/// `GRASP_FUZZ_CASES` when it is set, for a long run. Each file picks its default so that it
-/// reaches every generator branch many times and still finishes within a few seconds in
-/// the test profile.
+/// `GRASP_FUZZ_CASES` when it is set, for a long run; a fixed seed, or `GRASP_FUZZ_SEED`.
+/// Each file picks its default so that it reaches every generator branch many times and
+/// still finishes within a few seconds in the test profile.
 #[must_use]
 pub fn config(default_cases: u32) -> proptest::test_runner::Config {
-    let cases = match std::env::var("GRASP_FUZZ_CASES") {
+    proptest::test_runner::Config {
+        cases: from_env("GRASP_FUZZ_CASES", "a number of cases", default_cases),
+        rng_seed: proptest::test_runner::RngSeed::Fixed(from_env(
+            "GRASP_FUZZ_SEED",
+            "a 64-bit unsigned seed",
+            DEFAULT_SEED,
+        )),
+        ..proptest::test_runner::Config::default()
+    }
+}
+
+/// The number in environment variable `name`, or `default` when it is unset; a value that
+/// is not `what` fails the test run.
+fn from_env<T: std::str::FromStr>(name: &str, what: &str, default: T) -> T {
+    match std::env::var(name) {
         Ok(v) => v
             .trim()
             .parse()
-            .unwrap_or_else(|_| panic!("GRASP_FUZZ_CASES={v:?} is not a number of cases")),
-        Err(_) => default_cases,
-    };
-    proptest::test_runner::Config {
-        cases,
-        ..proptest::test_runner::Config::default()
+            .unwrap_or_else(|_| panic!("{name}={v:?} is not {what}")),
+        Err(_) => default,
     }
 }
 
@@ -124,7 +144,8 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static ALLOCATOR: Counting = Counting;
 
-/// A case in flight: when it started, the decoder's name, and the start of its input.
+/// A case in flight: when it is taken to hang, the decoder's name, and the start of its
+/// input.
 type Case = (Instant, String, Vec<u8>);
 
 /// The cases in flight, for the watchdog.
@@ -146,14 +167,14 @@ fn in_flight() -> &'static InFlight {
                     .cases
                     .lock()
                     .unwrap_or_else(PoisonError::into_inner);
-                if let Some((what, input)) = cases.values().find_map(|(start, what, input)| {
-                    (start.elapsed() > HANG_LIMIT).then_some((what, input))
+                if let Some((what, input)) = cases.values().find_map(|(hung_at, what, input)| {
+                    (Instant::now() > *hung_at).then_some((what, input))
                 }) {
                     // Straight to stderr: the test harness captures `eprintln!` of threads
                     // spawned by a test, and would never print it once the process aborts.
                     let _ = writeln!(
                         std::io::stderr(),
-                        "{what} has run for over {HANG_LIMIT:?} on an input starting \"{}\"",
+                        "{what} has run {HANG_MARGIN:?} past its time bound on an input starting \"{}\"",
                         input.escape_ascii()
                     );
                     std::process::abort();
@@ -168,17 +189,21 @@ fn in_flight() -> &'static InFlight {
 }
 
 /// Runs `decode` on `input` (what it is told to decode, for the bounds and for messages)
-/// and asserts it returned within [`TIME_BOUND`] and allocated at most
+/// and asserts it returned within [`time_bound`]`(input.len())` and allocated at most
 /// [`alloc_bound`]`(input.len())` at its peak. `what` names the decoder in messages.
 pub fn bounded<T>(what: &str, input: &[u8], decode: impl FnOnce() -> T) -> T {
     let watch = in_flight();
     let id = watch.next.fetch_add(1, Ordering::Relaxed);
     let shown = input[..input.len().min(SHOWN_INPUT_BYTES)].to_vec();
+    let time = time_bound(input.len());
     watch
         .cases
         .lock()
         .unwrap_or_else(PoisonError::into_inner)
-        .insert(id, (Instant::now(), what.to_owned(), shown));
+        .insert(
+            id,
+            (Instant::now() + time + HANG_MARGIN, what.to_owned(), shown),
+        );
     let base = LIVE.with(Cell::get);
     PEAK.with(|p| p.set(base));
     let start = Instant::now();
@@ -191,8 +216,8 @@ pub fn bounded<T>(what: &str, input: &[u8], decode: impl FnOnce() -> T) -> T {
         .unwrap_or_else(PoisonError::into_inner)
         .remove(&id);
     assert!(
-        elapsed < TIME_BOUND,
-        "{what} took {elapsed:?} on {} input bytes (bound {TIME_BOUND:?})",
+        elapsed < time,
+        "{what} took {elapsed:?} on {} input bytes (bound {time:?})",
         input.len()
     );
     let bound = alloc_bound(input.len());
