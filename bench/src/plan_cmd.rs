@@ -2,7 +2,7 @@
 //! scenes over several seeds, with physics lift tests of the rank-1 and a random grasp.
 
 use grasp_bench::planning::{Lifts, ScenarioReport, default_parts, preset_name, run_scenario};
-use grasp_planner::catalogue;
+use grasp_planner::{Gripper, catalogue};
 use grasp_sim::Preset;
 use serde::Serialize;
 
@@ -36,6 +36,9 @@ pub struct Args {
     /// library. The default is the part the default gripper is shaped for.
     #[arg(long, value_delimiter = ',', default_values_t = default_parts())]
     parts: Vec<String>,
+    /// The gripper: a built-in name or a gripper TOML file.
+    #[arg(long, default_value = "default")]
+    gripper: String,
 }
 
 #[derive(Serialize)]
@@ -62,7 +65,7 @@ struct Summary {
 struct Report {
     n: usize,
     seeds: u64,
-    gripper: &'static str,
+    gripper: String,
     parts: Vec<String>,
     threads: usize,
     presets: Vec<Summary>,
@@ -73,8 +76,7 @@ struct Report {
 pub fn run(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.seeds > 0, "--seeds must be at least 1");
     anyhow::ensure!(args.n > 0, "--n must be at least 1");
-    let gripper = catalogue::builtin("default")
-        .ok_or_else(|| anyhow::anyhow!("the default gripper is missing"))?;
+    let gripper = load_gripper(&args.gripper)?;
     let parts: Vec<String> = if args.parts.iter().any(|p| p == "all") {
         Vec::new()
     } else {
@@ -108,7 +110,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let report = Report {
         n: args.n,
         seeds: args.seeds,
-        gripper: "default",
+        gripper: gripper.name().to_owned(),
         parts: if parts.is_empty() {
             vec!["all".to_owned()]
         } else {
@@ -156,6 +158,22 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// A built-in gripper by name, or a gripper TOML file.
+pub fn load_gripper(name_or_path: &str) -> anyhow::Result<Gripper> {
+    if let Some(g) = catalogue::builtin(name_or_path) {
+        return Ok(g);
+    }
+    let path = std::path::Path::new(name_or_path);
+    anyhow::ensure!(
+        path.extension().is_some_and(|e| e == "toml"),
+        "--gripper {name_or_path:?} is neither a built-in ({}) nor a .toml file",
+        catalogue::BUILTIN_NAMES.join(", ")
+    );
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("reading --gripper {}: {e}", path.display()))?;
+    Gripper::from_toml(&text).map_err(|e| anyhow::anyhow!("--gripper {}: {e}", path.display()))
 }
 
 fn summarise(preset: Preset, rows: &[ScenarioReport]) -> Summary {

@@ -35,6 +35,8 @@ pub struct ScenarioReport {
     pub grasps_found: usize,
     /// ISF runs made.
     pub isf_runs: usize,
+    /// ISF iterations over all runs and pyramid levels.
+    pub isf_iterations: usize,
     /// Runs whose fit failed.
     pub fit_failures: usize,
     /// Accepted fits that duplicated a grasp already found.
@@ -49,6 +51,8 @@ pub struct ScenarioReport {
     pub isf_ms: f64,
     /// Check time summed over the runs, ms.
     pub checks_ms: f64,
+    /// Proposing the starts (the explorer), ms.
+    pub explore_ms: f64,
     /// Lift test of the rank-1 grasp (absent when no grasp or lifts not run).
     pub lift_top1: Option<bool>,
     /// Why the rank-1 lift failed.
@@ -178,6 +182,7 @@ pub fn run_scenario(
         time_to_n_ms: (s.stop == PlanStop::GraspsFound).then_some(s.elapsed_s * 1e3),
         grasps_found: result.grasps.len(),
         isf_runs: s.isf_runs,
+        isf_iterations: s.isf_iterations,
         fit_failures: s.fit_failures,
         duplicates: s.duplicates,
         collision_rejections: s.collision_rejections,
@@ -185,6 +190,7 @@ pub fn run_scenario(
         reach_rejections: s.reach_rejections,
         isf_ms: s.isf_s * 1e3,
         checks_ms: s.checks_s * 1e3,
+        explore_ms: s.explore_s * 1e3,
         lift_top1,
         lift_top1_failure,
         lift_random,

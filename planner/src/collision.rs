@@ -7,6 +7,14 @@
 //! pre-grasp pose to the grasp pose) and the closing (the body swept along its jaw motion from
 //! the open width to the contact width). A body is the convex hull of its corner points, so
 //! each sweep is the hull of the corners at the two ends.
+//!
+//! The approach keeps each body a clearance from the cloud
+//! ([`Obstacles::approach_clearance_m`]; not the fingertips' hull, which stands for their
+//! reach rather than for material) and, when the robot's execution error is given
+//! ([`ExecutionError`]), that error's worst displacement of each body as well: a point of a
+//! body at distance `r` from the TCP moves at most `position_m + angle_rad · r` under a pose
+//! error within it, so a body that clears the cloud by that much clears it under every such
+//! error. The closing sweep ends at the contacts and keeps none.
 
 use nalgebra::{Isometry3, Point3 as P3};
 use parry3d::query::intersection_test;
@@ -91,6 +99,25 @@ impl BinSpec {
     }
 }
 
+/// How far the executed grasp may be from the planned one: a position error and an angle
+/// error about any axis through the TCP. Zero (the default) checks the planned pose alone.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ExecutionError {
+    /// Largest position error, metres.
+    pub position_m: Real,
+    /// Largest angle error, radians.
+    pub angle_rad: Real,
+}
+
+impl ExecutionError {
+    /// How far a point at `distance_m` from the TCP moves at most under this error (small
+    /// angles: the chord of the arc is below its length).
+    #[must_use]
+    pub fn displacement_m(&self, distance_m: Real) -> Real {
+        self.position_m + self.angle_rad * distance_m
+    }
+}
+
 /// One pick's motion: approach at the open width, then close to the contact width.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Pick {
@@ -120,6 +147,11 @@ pub struct Obstacles<'a> {
     pub bin_margin_m: Real,
     /// Cloud points tolerated inside the gripper (sensor noise at the contacts).
     pub max_points: usize,
+    /// Clearance every body keeps from the cloud during the approach, metres: a point
+    /// nearer than this counts as inside.
+    pub approach_clearance_m: Real,
+    /// The robot's execution error the approach must clear besides.
+    pub execution_error: ExecutionError,
 }
 
 /// What a checked motion hit.
@@ -182,6 +214,19 @@ impl GripperGeometry {
         let bin_boxes = obstacles.bin.map(BinSpec::boxes).unwrap_or_default();
         let mut inside = 0usize;
         for (corners, motion, approach_only) in &self.bodies {
+            let reach = corners
+                .iter()
+                .map(|c| (c + motion * (pick.open_width_m - self.d0)).coords.norm())
+                .fold(0.0, Real::max);
+            // The tips' hull stands for the fingertips' reach, not for material: it takes
+            // the execution error but not the clearance.
+            let clearance = if *approach_only {
+                0.0
+            } else {
+                obstacles.approach_clearance_m
+            };
+            let error_margin = obstacles.execution_error.displacement_m(reach);
+            let approach_margin = clearance + error_margin;
             let at = |w: Real, shift: Vector3| {
                 corners
                     .iter()
@@ -197,18 +242,20 @@ impl GripperGeometry {
                     .chain(at(pick.contact_width_m, Vector3::zeros()))
                     .collect()
             };
-            for sweep in [approach, closing] {
+            for (sweep, margin) in [(approach, approach_margin), (closing, 0.0)] {
                 let Some(hull) = hull(&sweep) else { continue };
                 for (centre, half) in &bin_boxes {
                     let bin_pose =
                         Isometry3::translation(centre.x as f32, centre.y as f32, centre.z as f32);
-                    let cuboid =
-                        Cuboid::new((half + Vector3::repeat(obstacles.bin_margin_m)).cast::<f32>());
+                    let cuboid = Cuboid::new(
+                        (half + Vector3::repeat(obstacles.bin_margin_m + error_margin))
+                            .cast::<f32>(),
+                    );
                     if intersection_test(&pose32, &hull.shape, &bin_pose, &cuboid).unwrap_or(true) {
                         return Err(Hit::Bin);
                     }
                 }
-                inside += points_inside(&hull, &sweep, &pose32, obstacles);
+                inside += points_inside(&hull, &sweep, &pose32, obstacles, margin);
                 if inside > obstacles.max_points {
                     return Err(Hit::Cloud { points: inside });
                 }
@@ -307,6 +354,7 @@ struct Solid {
 
 impl Solid {
     /// Whether `p` (scene frame) lies inside the solid placed at `pose`.
+    #[cfg(test)]
     fn contains(&self, pose: &Isometry3<f32>, p: &P3<f32>) -> bool {
         self.signed_distance(pose, p) <= 0.0
     }
@@ -363,24 +411,28 @@ fn bounding_sphere(points: &[Point3]) -> (Point3, Real) {
     (centre, radius)
 }
 
+/// Cloud points (not ignored) inside `hull` with its faces pushed out by `margin_m` (a
+/// little more than the margin off its edges and corners).
 fn points_inside(
     hull: &Solid,
     local: &[Point3],
     pose: &Isometry3<f32>,
     obstacles: &Obstacles,
+    margin_m: Real,
 ) -> usize {
     let (centre, radius) = bounding_sphere(local);
     let centre = pose * centre.cast::<f32>();
+    let margin = margin_m as f32;
     obstacles
         .index
-        .within(&centre, radius as f32)
+        .within(&centre, radius as f32 + margin)
         .into_iter()
         .filter(|&i| {
             !obstacles
                 .ignore
                 .is_some_and(|m| m.get(i).copied().unwrap_or(false))
         })
-        .filter(|&i| hull.contains(pose, &obstacles.cloud[i]))
+        .filter(|&i| hull.signed_distance(pose, &obstacles.cloud[i]) <= margin)
         .count()
 }
 

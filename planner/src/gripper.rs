@@ -469,6 +469,26 @@ impl Gripper {
     pub fn approach_symmetries(&self) -> &[Rotation] {
         &self.symmetries
     }
+    /// How little the fingertips' own shape fixes the TCP's depth along the approach, from
+    /// 1 (flat pads: every contact normal across the approach, so a fit may slide along it)
+    /// to 0 (grooves, V-grooves: the mean squared approach component of the contact normals
+    /// reaches [`Gripper::DEPTH_HOLDING_NORMALS`]).
+    #[must_use]
+    pub fn depth_freedom(&self) -> Real {
+        let n = self.surface.len().max(1) as Real;
+        let along: Real = self
+            .surface
+            .iter()
+            .map(|s| s.n.dot(&self.approach).powi(2))
+            .sum::<Real>()
+            / n;
+        1.0 - (along / Self::DEPTH_HOLDING_NORMALS).min(1.0)
+    }
+
+    /// The mean squared approach component of the contact normals at which the fingertips
+    /// hold the depth by themselves (the default groove's is 0.22, a 90° V's 0.5).
+    pub const DEPTH_HOLDING_NORMALS: Real = 0.2;
+
     /// Jaw opening axis, tool frame (unit).
     #[must_use]
     pub fn jaw_axis(&self) -> Vector3 {

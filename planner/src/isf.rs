@@ -106,6 +106,13 @@ pub struct IsfParams {
     pub min_step_m: Real,
     /// Optional pull of the tool's approach axis toward a direction (scene frame).
     pub approach_prior: Option<ApproachPrior>,
+    /// Weight of a pull holding the TCP at the start's depth along the approach,
+    /// dimensionless (per pair, against the point-to-plane rows' unit weight), scaled by
+    /// [`Gripper::depth_freedom`]; 0 turns it off. A part seen from above shows its upper
+    /// flanks only, whose pairs pull flat pads down past the widest section toward whatever
+    /// lies below: the start's depth is the explorer's reading of where the flanks are, and
+    /// this keeps the fit near it. Fingertips that fix the depth by their shape need no pull.
+    pub depth_prior_weight: Real,
 }
 
 /// A soft constraint that pulls the approach axis toward a preferred direction.
@@ -131,6 +138,7 @@ impl Default for IsfParams {
             ipfo_iterations: 8,
             min_step_m: 5e-6,
             approach_prior: None,
+            depth_prior_weight: 0.25,
         }
     }
 }
@@ -280,6 +288,9 @@ pub fn isf(
 
     // Init (Alg. 1 line 2): place ∂F at (R_c, t_c, d0), the width clipped into the limits.
     let mut pose = start.scene_from_tool;
+    let start_tcp = Point3::from(pose.translation.vector);
+    let start_approach = pose.rotation * gripper.approach_axis();
+    let depth_weight = params.depth_prior_weight * gripper.depth_freedom();
     let mut width = start.width_m.clamp(gripper.d_min_m(), gripper.d_max_m());
     let mut iterations_per_level = vec![0; params.levels];
     let mut stop = StopReason::Converged;
@@ -316,14 +327,15 @@ pub fn isf(
             }
             // Our addition: a finger without its pairs on a coarse level is inside the part or
             // beside it; open the jaw (as a pick approaches open) so it meets the surface from
-            // outside instead of being dragged deeper by the other fingers; hold it open
-            // until every finger has found the surface.
+            // outside instead of being dragged deeper by the other fingers, by the level's
+            // gate at a time (a wide jaw opened fully would leave both fingers far from a
+            // small part); hold it until every finger has found the surface.
             let searching = work
                 .per_finger
                 .iter()
                 .any(|&c| c < params.min_pairs_per_finger);
             if searching {
-                width = gripper.d_max_m();
+                width = (width + gate).min(gripper.d_max_m());
                 searching_for += 1;
                 // A finger that has not found the surface in a few iterations with the jaw open
                 // will not: most starts in a bin land beside any graspable surface, and ending
@@ -353,7 +365,12 @@ pub fn isf(
                 gripper,
                 params,
                 &work.pairs,
-                gate,
+                Reach {
+                    max_translation_m: gate,
+                    start_tcp,
+                    start_approach,
+                    depth_weight,
+                },
                 !searching,
                 &mut pose,
                 &mut width,
@@ -478,6 +495,13 @@ fn check_params(p: &IsfParams) -> Result<(), IsfError> {
     if !(p.min_step_m.is_finite() && p.min_step_m >= 0.0) {
         return bad("min_step_m", p.min_step_m, "must be zero or positive");
     }
+    if !(p.depth_prior_weight.is_finite() && p.depth_prior_weight >= 0.0) {
+        return bad(
+            "depth_prior_weight",
+            p.depth_prior_weight,
+            "must be zero or positive",
+        );
+    }
     if let Some(prior) = p.approach_prior {
         if !(prior.weight_m.is_finite() && prior.weight_m >= 0.0) {
             return bad(
@@ -580,6 +604,17 @@ fn filter(
     }
 }
 
+/// How far a palm step may go: its trust region, and the start's TCP whose depth the
+/// depth prior holds it to with `depth_weight` ([`IsfParams::depth_prior_weight`] times
+/// [`Gripper::depth_freedom`]).
+#[derive(Debug, Clone, Copy)]
+struct Reach {
+    max_translation_m: Real,
+    start_tcp: Point3,
+    start_approach: Vector3,
+    depth_weight: Real,
+}
+
 /// IPFO: block-coordinate descent over the jaw displacement and the palm pose, on fixed
 /// pairs (the jaw held where `move_jaw` is false). Returns false if the solve degenerated.
 ///
@@ -591,7 +626,7 @@ fn ipfo(
     gripper: &Gripper,
     params: &IsfParams,
     pairs: &[Pair],
-    max_translation_m: Real,
+    reach: Reach,
     move_jaw: bool,
     pose: &mut Pose,
     width: &mut Real,
@@ -602,7 +637,7 @@ fn ipfo(
         if move_jaw {
             finger_step(gripper, pairs, pose, width);
         }
-        if !palm_step(gripper, params, pairs, max_translation_m, pose, *width) {
+        if !palm_step(gripper, params, pairs, reach, pose, *width) {
             return false;
         }
         // Stop when the error no longer changes.
@@ -643,7 +678,7 @@ fn palm_step(
     gripper: &Gripper,
     params: &IsfParams,
     pairs: &[Pair],
-    max_translation_m: Real,
+    reach: Reach,
     pose: &mut Pose,
     width: Real,
 ) -> bool {
@@ -682,6 +717,20 @@ fn palm_step(
         let mut gb = g.fixed_rows_mut::<3>(0);
         gb += skew.transpose() * (prior.direction - a) * w2;
     }
+    let depth_weight = reach.depth_weight;
+    if depth_weight > 0.0 {
+        // Row w·[0ᵀ, aᵀ]·x = −w·a·(tcp − start), `a` the start's approach: the translation
+        // along it, held toward the start's depth. Along the start's approach, not the
+        // current one: a tilted approach would let the pull be met by sliding along a
+        // symmetric part (a cylinder's axis) instead. And not the rotation's share of the
+        // TCP's move, which would tilt the gripper about the pairs' centroid instead.
+        let a = reach.start_approach;
+        let tcp = Point3::from(pose.translation.vector);
+        let w2 = depth_weight * depth_weight * n;
+        let row = Vector6::new(0.0, 0.0, 0.0, a.x, a.y, a.z);
+        h += row * row.transpose() * w2;
+        g += row * (-a.dot(&(tcp - reach.start_tcp))) * w2;
+    }
     // Light damping keeps symmetric directions (sliding along a pin) from drifting.
     for k in 0..3 {
         h[(k, k)] += 2e-6 * n;
@@ -695,7 +744,7 @@ fn palm_step(
     }
     // A trust region: the linearisation holds for small steps only.
     let omega = clamp_norm(Vector3::new(x[0], x[1], x[2]), MAX_ROTATION_STEP_RAD);
-    let tau = clamp_norm(Vector3::new(x[3], x[4], x[5]), max_translation_m);
+    let tau = clamp_norm(Vector3::new(x[3], x[4], x[5]), reach.max_translation_m);
     let rot = Rotation::from_scaled_axis(omega);
     *pose = nalgebra::Translation3::from(c + tau) * rot * nalgebra::Translation3::from(-c) * *pose;
     true

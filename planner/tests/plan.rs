@@ -4,30 +4,14 @@
 
 mod common;
 
-use common::top_down;
-use grasp_planner::collision::{GripperGeometry, Hit, Obstacles, Pick};
+use common::{bin, seen_from_above, top_down};
+use grasp_planner::collision::{ExecutionError, GripperGeometry, Hit, Obstacles, Pick};
 use grasp_planner::math::{Pose, Real, Vector3};
 use grasp_planner::reach::RobotModel;
 use grasp_planner::{
     Aabb, ApproachConstraint, BinSpec, Grasp, Mode, ObjectSurface, PlanError, PlanRequest,
     PlanStop, PointCloud, catalogue, plan, synthetic,
 };
-
-/// A bin 30 × 20 cm inside, 10 cm deep, floor at z = 0.
-fn bin() -> BinSpec {
-    BinSpec {
-        inner_min_m: [-0.15, -0.10, 0.0],
-        inner_max_m: [0.15, 0.10, 0.10],
-        wall_thickness_m: 0.01,
-    }
-}
-
-/// Only the part of a cloud a camera above would see (normals with a +z component).
-fn seen_from_above(cloud: &PointCloud) -> PointCloud {
-    let normals = cloud.normals().unwrap();
-    let keep: Vec<usize> = (0..cloud.len()).filter(|&i| normals[i].z > -0.2).collect();
-    cloud.select(&keep)
-}
 
 /// A 20 mm pin lying along `y` at `(x, y)` on the floor.
 fn pin_at(x: Real, y: Real, length_m: Real) -> PointCloud {
@@ -163,6 +147,8 @@ fn obstacles(s: &ObjectSurface) -> Obstacles<'_> {
         bin: None,
         bin_margin_m: 0.0,
         max_points: 3,
+        approach_clearance_m: 0.0,
+        execution_error: ExecutionError::default(),
     }
 }
 

@@ -1,5 +1,6 @@
 //! Planning request and reply conversions.
 
+use grasp_planner::collision::ExecutionError;
 use grasp_planner::{
     ApproachConstraint, BinSpec, Grasp, Mode, PlanRequest, PlanResult, PlanStats, PlanStop,
     RobotModel,
@@ -88,6 +89,14 @@ pub fn plan_request(r: &v1::PlanGraspsRequest) -> Result<PlanRequest, Conversion
         mode,
         clusters: or(r.clusters, defaults.clusters),
         pregrasp_offset_m: r.pregrasp_offset_m.unwrap_or(defaults.pregrasp_offset_m),
+        clearance_m: r.clearance_m.unwrap_or(defaults.clearance_m),
+        execution_error: r
+            .execution_error
+            .as_ref()
+            .map_or(defaults.execution_error, |e| ExecutionError {
+                position_m: e.position_m,
+                angle_rad: e.angle_rad,
+            }),
         isf: defaults.isf,
     })
 }

@@ -77,6 +77,19 @@ fn check(bytes: &[u8]) {
     if let Ok((p, Ok(()))) = &decoded.plan {
         assert!(p.max_grasps >= 1 && p.max_isf_runs >= 1 && p.batch_size >= 1);
         assert!(p.time_budget_s.is_none_or(|b| b.is_finite() && b > 0.0));
+        for (v, max) in [
+            (p.clearance_m, grasp_planner::plan::MAX_CLEARANCE_M),
+            (
+                p.execution_error.position_m,
+                grasp_planner::plan::MAX_EXECUTION_POSITION_ERROR_M,
+            ),
+            (
+                p.execution_error.angle_rad,
+                grasp_planner::plan::MAX_EXECUTION_ANGLE_ERROR_RAD,
+            ),
+        ] {
+            assert!((0.0..=max).contains(&v), "accepted {v} against {max}");
+        }
     }
     if let Ok(c) = &decoded.cloud {
         let n = c.cloud.len();
@@ -547,6 +560,19 @@ fn request() -> impl Strategy<Value = v1::PlanGraspsRequest> {
             opt(prop_oneof![3 => 0.0..0.2f64, 1 => extreme_f64()]),
             count(),
         ),
+        (
+            opt(prop_oneof![3 => 0.0..0.01f64, 1 => extreme_f64()]),
+            seldom(
+                (
+                    prop_oneof![3 => 0.0..0.01f64, 1 => extreme_f64()],
+                    prop_oneof![3 => 0.0..0.1f64, 1 => extreme_f64()],
+                )
+                    .prop_map(|(position_m, angle_rad)| v1::ExecutionError {
+                        position_m,
+                        angle_rad,
+                    }),
+            ),
+        ),
     )
         .prop_map(
             |(
@@ -554,6 +580,7 @@ fn request() -> impl Strategy<Value = v1::PlanGraspsRequest> {
                 (max_grasps, time_budget_s, max_isf_runs, seed),
                 (approach, bin, robot),
                 (mode, clusters, pregrasp_offset_m, batch_size),
+                (clearance_m, execution_error),
             )| v1::PlanGraspsRequest {
                 cloud,
                 gripper,
@@ -570,6 +597,8 @@ fn request() -> impl Strategy<Value = v1::PlanGraspsRequest> {
                 clusters,
                 pregrasp_offset_m,
                 batch_size,
+                clearance_m,
+                execution_error,
             },
         )
 }

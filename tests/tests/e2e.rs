@@ -371,7 +371,7 @@ async fn metrics_parse_and_move_after_calls() {
             .iter()
             .map(|g| g.name.as_str())
             .collect::<Vec<_>>(),
-        ["default", "flat"]
+        grasp_planner::catalogue::BUILTIN_NAMES
     );
     let reply = client
         .plan(plan_request(&pin_cloud(), 2, 20, 1))

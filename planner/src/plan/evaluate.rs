@@ -22,12 +22,17 @@ impl Gates {
     const MAX_RMS_M: Real = 0.0015;
     /// Smallest contact coverage of any finger.
     const MIN_COVERAGE: Real = 0.05;
-    /// How far each finger opens beyond contact for the approach, metres.
+    /// How far each finger opens beyond contact for the approach, at least, metres.
     const OPEN_MARGIN_M: Real = 0.005;
+    /// Openings tried for the approach, evenly from contact plus the margin to the jaw's
+    /// limit: a fingertip whose lips reach inward (a V or a deep groove) or a crowded
+    /// neighbourhood may need more than the margin, and the jaw opens wider where the
+    /// neighbourhood allows.
+    const OPENINGS: usize = 4;
+    /// Openings closer together than this are not tried separately, metres.
+    const MIN_OPENING_STEP_M: Real = 0.002;
     /// Cloud points tolerated inside a body (sensor noise at the contacts).
     const MAX_POINTS_IN_COLLISION: usize = 3;
-    /// Clearance kept from the declared bin, metres.
-    const BIN_MARGIN_M: Real = 0.001;
     /// Back-off along the approach for a colliding fit: step, metres.
     const BACKOFF_STEP_M: Real = 0.001;
     /// Back-off steps at most.
@@ -167,6 +172,36 @@ impl<'s, 'a> Evaluator<'s, 'a> {
         }))
     }
 
+    /// The narrowest of the [`Gates::OPENINGS`] openings whose whole pick is
+    /// collision-free, or the narrowest's hit.
+    fn clear_opening(&self, fit: &IsfResult, obstacles: &Obstacles<'_>) -> Result<Real, Hit> {
+        let (g, r) = (self.scene.gripper, self.scene.request);
+        let narrowest = (fit.contact_width_m + 2.0 * Gates::OPEN_MARGIN_M).min(g.d_max_m());
+        let step = (g.d_max_m() - narrowest) / (Gates::OPENINGS - 1) as Real;
+        let tries = if step < Gates::MIN_OPENING_STEP_M {
+            1
+        } else {
+            Gates::OPENINGS
+        };
+        let check = |open: Real| {
+            let pick = Pick {
+                scene_from_tool: fit.scene_from_tool,
+                open_width_m: open,
+                contact_width_m: fit.contact_width_m,
+                pregrasp_offset_m: r.pregrasp_offset_m,
+            };
+            self.geometry.check_pick(&pick, obstacles)
+        };
+        let first_hit = match check(narrowest) {
+            Ok(()) => return Ok(narrowest),
+            Err(hit) => hit,
+        };
+        (1..tries)
+            .map(|k| narrowest + step * k as Real)
+            .find(|&open| check(open).is_ok())
+            .ok_or(first_hit)
+    }
+
     /// The fit, backed off if need be, whose whole pick is collision-free, and its open
     /// width. A part seen only from above lets the fit slide down its flanks into the floor
     /// or a neighbour: back off along the approach, [`Gates::BACKOFF_STEP_M`] at a time, and
@@ -181,23 +216,18 @@ impl<'s, 'a> Evaluator<'s, 'a> {
             index: self.scene.surface.index(),
             ignore: Some(&self.scene.on_bin),
             bin: r.bin.as_ref(),
-            bin_margin_m: Gates::BIN_MARGIN_M,
+            bin_margin_m: r.clearance_m,
             max_points: Gates::MAX_POINTS_IN_COLLISION,
+            approach_clearance_m: r.clearance_m,
+            execution_error: r.execution_error,
         };
         let approach = fit.scene_from_tool.rotation * g.approach_axis();
         let base = fit.scene_from_tool;
         let mut fit = Cow::Borrowed(fit);
         let mut step = 0;
         loop {
-            let open = (fit.contact_width_m + 2.0 * Gates::OPEN_MARGIN_M).min(g.d_max_m());
-            let pick = Pick {
-                scene_from_tool: fit.scene_from_tool,
-                open_width_m: open,
-                contact_width_m: fit.contact_width_m,
-                pregrasp_offset_m: r.pregrasp_offset_m,
-            };
-            let hit = match self.geometry.check_pick(&pick, &obstacles) {
-                Ok(()) => return Ok((fit, open)),
+            let hit = match self.clear_opening(&fit, &obstacles) {
+                Ok(open) => return Ok((fit, open)),
                 Err(hit) => hit,
             };
             let rejected = Outcome::Collision {

@@ -24,6 +24,7 @@ use crate::isf::{IsfStart, ObjectSurface};
 use crate::kmeans::kmeans;
 use crate::math::{Point3, Pose, Real, Rotation, Vector3, pose_from_axes};
 
+use super::local::LocalPart;
 use super::select::SameGrasp;
 use super::{Grasp, PlanError, PlanRequest};
 
@@ -188,11 +189,17 @@ pub trait Explorer {
 ///
 /// A pull of arm `k` starts ISF at the cluster's medoid (first pull) or at a random member
 /// point (later pulls; up to [`Bandit::ANCHOR_TRIES`] draws for one not over a grasp already
-/// found). The start: the approach tilted at random within half the cone; the jaw across the
-/// local part (perpendicular to the main axis of the points within
-/// [`Bandit::LOCAL_AXIS_RADIUS_M`], jittered by up to [`Bandit::ALIGNED_JITTER_RAD`]) on
-/// [`Bandit::ALIGNED_FRACTION`] of the starts, at a random roll otherwise; the TCP half the
-/// reference width below the surface point; the jaw open. The next arm minimises the lower
+/// found). The start reads the part around the anchor (its smooth segment, `local.rs`): the
+/// approach tilted at random within half the cone; the jaw across the part's main axis on
+/// [`Bandit::ACROSS_FRACTION`] of the starts, along it on [`Bandit::ALONG_FRACTION`] (both
+/// jittered by up to [`Bandit::ALIGNED_JITTER_RAD`]), at a random roll otherwise, and the
+/// part's other axis when the drawn direction is wider than the stroke; the TCP at the middle
+/// of the part's extent across the jaw, at the height of its flanks; the jaw
+/// [`Bandit::START_MARGIN_M`] wider than that extent on each side. A part wider than the
+/// stroke every way, and an anchor on a face seen edge-on, count as a failed pull without
+/// running ISF; with too few points
+/// around to read a part, the start is the paper's (the TCP half the reference width below
+/// the anchor, the jaw fully open, at a random roll). The next arm minimises the lower
 /// confidence bound `mean_regret_k − c·√(2·ln(n + 1) / n_k)` (`c` =
 /// [`Bandit::EXPLORATION`], unvisited arms first): arms with low [`Regret`] are pulled more,
 /// a high-regret arm's weight falls, and the bound keeps exploring. Within a batch, arms
@@ -201,6 +208,8 @@ pub trait Explorer {
 pub struct Bandit {
     rng: ChaCha8Rng,
     arms: Vec<Arm>,
+    /// Scratch space of the local part's segment growing, one flag per cloud point.
+    seen: Vec<bool>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -222,10 +231,15 @@ impl Bandit {
     pub const CLUSTERING_POINTS: usize = 4000;
     /// Lloyd iterations of k-means.
     pub const CLUSTERING_ITERATIONS: usize = 30;
-    /// Radius of the neighbourhood whose main axis the jaw is put across, metres.
-    pub const LOCAL_AXIS_RADIUS_M: f32 = 0.015;
-    /// Fraction of starts with the jaw across the local main axis (the rest at random roll).
-    pub const ALIGNED_FRACTION: f64 = 0.75;
+    /// Fraction of starts with the jaw across the local part's main axis.
+    pub const ACROSS_FRACTION: f64 = 0.55;
+    /// Fraction of starts with the jaw along the main axis (the rest at random roll).
+    pub const ALONG_FRACTION: f64 = 0.2;
+    /// How much wider than the part's extent a start opens the jaw, each side, metres.
+    pub const START_MARGIN_M: Real = 0.004;
+    /// Anchors a pull may find nothing to start at (a part wider than the stroke, a face seen
+    /// edge-on), per start proposed, before the batch ends short.
+    pub const MAX_TOO_WIDE_PER_START: usize = 4;
     /// Jitter of an aligned jaw about the approach, radians either way.
     pub const ALIGNED_JITTER_RAD: Real = 10.0 * std::f64::consts::PI / 180.0;
 
@@ -257,16 +271,21 @@ impl Bandit {
                 .min_by(|&a, &b| dist2(a).total_cmp(&dist2(b)))
                 .unwrap_or(thinned[0]);
         }
-        Self { rng, arms }
+        Self {
+            rng,
+            arms,
+            seen: Vec::new(),
+        }
     }
 
-    /// The start of a pull at `anchor`, as the type's docs say. (The paper samples the
-    /// orientation at random; aligning the jaw with the local geometry saves most of the runs
-    /// that would close the jaw along an elongated part.)
-    fn start_pose(&mut self, scene: &Scene<'_>, anchor: usize) -> IsfStart {
+    /// The start of a pull at `anchor`, as the type's docs say, or `None` when the part
+    /// there is wider than the stroke in every direction tried or the anchor is on a face
+    /// seen edge-on. (The paper samples the
+    /// orientation at random and opens the jaw fully; putting the jaw across the local part,
+    /// a little wider than it, at its flanks, saves most of the runs that would close along an
+    /// elongated part or be captured by a neighbour or the floor.)
+    fn start_pose(&mut self, scene: &Scene<'_>, anchor: usize) -> Option<IsfStart> {
         let (request, rng) = (scene.request, &mut self.rng);
-        let anchor_point = scene.surface.cloud().points()[anchor];
-        let local_axis = local_major_axis(scene, &anchor_point);
         let dir = request.approach.direction;
         let tilt = rng.random_range(0.0..=0.5 * request.approach.max_tilt_rad);
         let azimuth = rng.random_range(0.0..std::f64::consts::TAU);
@@ -275,22 +294,40 @@ impl Bandit {
             Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(dir), azimuth) * ortho;
         let approach =
             Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(tilt_axis), tilt) * dir;
-        let aligned = rng.random_bool(Self::ALIGNED_FRACTION);
+        let about_approach = |angle: Real| {
+            Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), angle)
+        };
+        let choice = rng.random_range(0.0..1.0);
         let jitter = rng.random_range(-Self::ALIGNED_JITTER_RAD..=Self::ALIGNED_JITTER_RAD);
         let roll = rng.random_range(0.0..std::f64::consts::PI);
-        let across = local_axis
-            .filter(|_| aligned)
-            .and_then(|axis| approach.cross(&axis).try_normalize(1e-6))
-            .map(|jaw| {
-                Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), jitter) * jaw
-            });
-        let jaw = across.unwrap_or_else(|| {
-            Rotation::from_axis_angle(&nalgebra::Unit::new_normalize(approach), roll)
-                * any_perpendicular(&approach)
-        });
         let g = scene.gripper;
-        let tcp = anchor_point.cast::<f64>() + approach * (0.5 * g.d0_m());
-        start_at(g, tcp, approach, jaw, g.d_max_m())
+        let random_jaw = about_approach(roll) * any_perpendicular(&approach);
+        let Some(part) = LocalPart::around(scene, anchor, approach, &mut self.seen) else {
+            // Too few points around to read the part: the paper's start, at the anchor.
+            let anchor_point = scene.surface.cloud().points()[anchor].cast::<f64>();
+            let tcp = anchor_point + approach * (0.5 * g.d0_m());
+            return Some(start_at(g, tcp, approach, random_jaw, g.d_max_m()));
+        };
+        if part.edge_on() {
+            return None;
+        }
+        let (across, along) = (part.axis(1), part.axis(0));
+        let first = if choice < Self::ACROSS_FRACTION {
+            about_approach(jitter) * across
+        } else if choice < Self::ACROSS_FRACTION + Self::ALONG_FRACTION {
+            about_approach(jitter) * along
+        } else {
+            random_jaw
+        };
+        // The drawn direction, then the part's two axes: the first the jaw spans.
+        [first, across, along].iter().find_map(|jaw| {
+            let span = part.across(jaw, g.d_max_m())?;
+            (span.extent_m < g.d_max_m()).then(|| {
+                let width =
+                    (span.extent_m + 2.0 * Self::START_MARGIN_M).clamp(g.d_min_m(), g.d_max_m());
+                start_at(g, span.centre, approach, *jaw, width)
+            })
+        })
     }
 
     /// A random member of `arm`, preferring one that is not over a grasp already found: up
@@ -325,16 +362,25 @@ impl Explorer for Bandit {
         out: &mut Vec<Proposal>,
     ) {
         let mut virtual_pulls = vec![0usize; self.arms.len()];
-        for _ in 0..count {
+        let (start_len, mut too_wide) = (out.len(), 0);
+        while out.len() - start_len < count && too_wide < count * Self::MAX_TOO_WIDE_PER_START {
             let k = choose_arm(&self.arms, &virtual_pulls);
             let anchor = if self.arms[k].pulls + virtual_pulls[k] == 0 {
                 self.arms[k].medoid
             } else {
                 self.fresh_anchor(scene, k, accepted)
             };
+            let Some(start) = self.start_pose(scene, anchor) else {
+                // Nothing to start here: a failed pull, without running ISF.
+                too_wide += 1;
+                let arm = &mut self.arms[k];
+                arm.pulls += 1;
+                arm.regret_sum += Regret::FIT_FAILED;
+                continue;
+            };
             virtual_pulls[k] += 1;
             out.push(Proposal {
-                start: self.start_pose(scene, anchor),
+                start,
                 arm: k,
                 source: "bandit",
             });
@@ -398,32 +444,6 @@ pub fn start_at(
         scene_from_tool: frame * tool_axes.inverse(),
         width_m,
     }
-}
-
-/// The main axis (largest spread) of the non-bin points within
-/// [`Bandit::LOCAL_AXIS_RADIUS_M`] of `anchor`.
-fn local_major_axis(scene: &Scene<'_>, anchor: &nalgebra::Point3<f32>) -> Option<Vector3> {
-    let points = scene.surface.cloud().points();
-    let near: Vec<Vector3> = scene
-        .surface
-        .index()
-        .within(anchor, Bandit::LOCAL_AXIS_RADIUS_M)
-        .into_iter()
-        .filter(|&i| !scene.on_bin[i])
-        .map(|i| points[i].coords.cast::<f64>())
-        .collect();
-    if near.len() < 10 {
-        return None;
-    }
-    let mean = near.iter().sum::<Vector3>() / near.len() as Real;
-    let cov = near
-        .iter()
-        .fold(nalgebra::Matrix3::<Real>::zeros(), |acc, p| {
-            acc + (p - mean) * (p - mean).transpose()
-        });
-    let eig = nalgebra::SymmetricEigen::new(cov);
-    let imax = eig.eigenvalues.imax();
-    Some(eig.eigenvectors.column(imax).into_owned())
 }
 
 fn any_perpendicular(v: &Vector3) -> Vector3 {

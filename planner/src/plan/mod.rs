@@ -23,6 +23,7 @@
 
 mod evaluate;
 mod explore;
+mod local;
 mod request;
 mod score;
 mod select;
@@ -38,7 +39,8 @@ use crate::math::{Pose, Real, Vector3};
 
 pub use explore::{Bandit, Explorer, Feedback, Outcome, Proposal, Regret, Scene, start_at};
 pub use request::{
-    ApproachConstraint, DEFAULT_BATCH_SIZE, MAX_BATCH_SIZE, Mode, PLAN_MAX_ISF_ITERATIONS,
+    ApproachConstraint, DEFAULT_BATCH_SIZE, DEFAULT_CLEARANCE_M, MAX_BATCH_SIZE, MAX_CLEARANCE_M,
+    MAX_EXECUTION_ANGLE_ERROR_RAD, MAX_EXECUTION_POSITION_ERROR_M, Mode, PLAN_MAX_ISF_ITERATIONS,
     PlanRequest,
 };
 pub use score::{ScoreParts, ScoreWeights};

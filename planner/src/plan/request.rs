@@ -5,7 +5,7 @@
 //! in [`PlanRequest::validate`], and each error names the field as the wire spells it.
 
 use crate::cloud::Aabb;
-use crate::collision::BinSpec;
+use crate::collision::{BinSpec, ExecutionError};
 use crate::isf::IsfParams;
 use crate::math::{Real, Vector3, unit_vector};
 use crate::reach::RobotModel;
@@ -52,6 +52,15 @@ pub const DEFAULT_BATCH_SIZE: usize = 4;
 /// other's outcomes, and a batch beyond this many wastes more runs than parallelism repays.
 pub const MAX_BATCH_SIZE: usize = 256;
 
+/// The default [`PlanRequest::clearance_m`], metres.
+pub const DEFAULT_CLEARANCE_M: Real = 0.002;
+/// The largest [`PlanRequest::clearance_m`], metres.
+pub const MAX_CLEARANCE_M: Real = 0.05;
+/// The largest position error of [`PlanRequest::execution_error`], metres.
+pub const MAX_EXECUTION_POSITION_ERROR_M: Real = 0.05;
+/// The largest angle error of [`PlanRequest::execution_error`], radians (20°).
+pub const MAX_EXECUTION_ANGLE_ERROR_RAD: Real = 0.35;
+
 /// What to plan.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlanRequest {
@@ -84,6 +93,14 @@ pub struct PlanRequest {
     pub clusters: usize,
     /// Distance of the pre-grasp pose back along the approach axis, metres.
     pub pregrasp_offset_m: Real,
+    /// Clearance every collision body keeps from the cloud during the approach and from the
+    /// declared bin throughout, metres, at most [`MAX_CLEARANCE_M`]: calibration, the fingertips'
+    /// edges and the part's unseen underside are not known to the millimetre.
+    pub clearance_m: Real,
+    /// The robot's expected execution error: the approach is checked to stay clear under any
+    /// pose error within it, each at most [`MAX_EXECUTION_POSITION_ERROR_M`] and
+    /// [`MAX_EXECUTION_ANGLE_ERROR_RAD`].
+    pub execution_error: ExecutionError,
     /// ISF settings. The default is the paper's but for the iteration cap `I0`, 20 instead of
     /// 200 (so 20, 10, 5 and 2 iterations on the four levels): in a bin most runs start off any
     /// graspable surface, and those that have not converged by then rarely become grasps, while
@@ -108,6 +125,8 @@ impl Default for PlanRequest {
             mode: Mode::Baseline,
             clusters: 6,
             pregrasp_offset_m: 0.05,
+            clearance_m: DEFAULT_CLEARANCE_M,
+            execution_error: ExecutionError::default(),
             isf: IsfParams {
                 max_iterations: PLAN_MAX_ISF_ITERATIONS,
                 ..IsfParams::default()
@@ -152,6 +171,25 @@ impl PlanRequest {
                     self.pregrasp_offset_m
                 ),
             );
+        }
+        for (field, v, max, unit) in [
+            ("clearance_m", self.clearance_m, MAX_CLEARANCE_M, "metres"),
+            (
+                "execution_error.position_m",
+                self.execution_error.position_m,
+                MAX_EXECUTION_POSITION_ERROR_M,
+                "metres",
+            ),
+            (
+                "execution_error.angle_rad",
+                self.execution_error.angle_rad,
+                MAX_EXECUTION_ANGLE_ERROR_RAD,
+                "radians",
+            ),
+        ] {
+            if !(v.is_finite() && (0.0..=max).contains(&v)) {
+                return bad(field, format!("{v} is not in [0, {max}] {unit}"));
+            }
         }
         if let Err(length) = unit_vector(&self.approach.direction) {
             return bad(
