@@ -1,0 +1,234 @@
+//! The Robotiq 2F driver over Modbus TCP (`tokio-modbus`).
+//!
+//! Moves follow Robotiq's handshake: write the target with rGTO clear, then with rGTO set,
+//! and poll the status until gPR echoes the target and gOBJ says the fingers stopped.
+
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use tokio::time::Instant;
+use tokio_modbus::client::{Context, Reader, Writer};
+use tokio_modbus::{Slave, client::tcp};
+
+use super::robotiq::{
+    self, Activation, BLOCK_REGISTERS, Command, ObjectStatus, RegisterMap, RobotiqModel, Status,
+};
+use super::{Gripper, GripperError, GripperState, JawMove};
+
+/// How often the status is polled while waiting.
+const POLL_INTERVAL: Duration = Duration::from_millis(10);
+
+/// Where and what the gripper is.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Robotiq2fConfig {
+    /// The Modbus TCP address (port 502 on a Robotiq controller).
+    pub addr: SocketAddr,
+    /// The Modbus unit ID (9 for a Robotiq gripper).
+    pub unit_id: u8,
+    /// Where the register blocks are.
+    pub registers: RegisterMap,
+    /// Stroke and ranges.
+    pub model: RobotiqModel,
+}
+
+/// A Robotiq 2F-85 or 2F-140 on Modbus TCP.
+pub struct Robotiq2f {
+    config: Robotiq2fConfig,
+    context: Context,
+}
+
+impl Robotiq2f {
+    /// Connects.
+    pub async fn connect(config: Robotiq2fConfig, timeout: Duration) -> Result<Self, GripperError> {
+        let context = tokio::time::timeout(
+            timeout,
+            tcp::connect_slave(config.addr, Slave(config.unit_id)),
+        )
+        .await
+        .map_err(|_| GripperError::Timeout {
+            operation: "connecting",
+            timeout,
+        })?
+        .map_err(|source| GripperError::Connect {
+            addr: config.addr,
+            source,
+        })?;
+        Ok(Self { config, context })
+    }
+
+    /// The model driven.
+    #[must_use]
+    pub fn model(&self) -> RobotiqModel {
+        self.config.model
+    }
+
+    async fn write(
+        &mut self,
+        operation: &'static str,
+        command: Command,
+        deadline: Instant,
+        timeout: Duration,
+    ) -> Result<(), GripperError> {
+        let registers = robotiq::to_registers(command.to_bytes());
+        let call = self
+            .context
+            .write_multiple_registers(self.config.registers.command, &registers);
+        let reply = tokio::time::timeout_at(deadline, call)
+            .await
+            .map_err(|_| GripperError::Timeout { operation, timeout })?;
+        match reply {
+            Ok(Ok(())) => Ok(()),
+            Ok(Err(code)) => Err(GripperError::Exception { operation, code }),
+            Err(source) => Err(GripperError::Modbus { operation, source }),
+        }
+    }
+
+    async fn read(
+        &mut self,
+        operation: &'static str,
+        deadline: Instant,
+        timeout: Duration,
+    ) -> Result<Status, GripperError> {
+        let call = self
+            .context
+            .read_input_registers(self.config.registers.status, BLOCK_REGISTERS);
+        let reply = tokio::time::timeout_at(deadline, call)
+            .await
+            .map_err(|_| GripperError::Timeout { operation, timeout })?;
+        let words = match reply {
+            Ok(Ok(words)) => words,
+            Ok(Err(code)) => return Err(GripperError::Exception { operation, code }),
+            Err(source) => return Err(GripperError::Modbus { operation, source }),
+        };
+        let words: [u16; 3] = words
+            .as_slice()
+            .try_into()
+            .map_err(|_| GripperError::ShortRead {
+                operation,
+                expected: usize::from(BLOCK_REGISTERS),
+                got: words.len(),
+            })?;
+        Ok(Status::from_bytes(robotiq::from_registers(words)))
+    }
+
+    /// Polls until `done` holds for the status, failing on a fault.
+    async fn poll_until(
+        &mut self,
+        operation: &'static str,
+        deadline: Instant,
+        timeout: Duration,
+        done: impl Fn(&Status) -> bool,
+    ) -> Result<Status, GripperError> {
+        loop {
+            let status = self.read(operation, deadline, timeout).await?;
+            // Minor faults (below 0x08) clear themselves once the cause is gone.
+            if status.fault >= 0x08 {
+                return Err(GripperError::Fault {
+                    operation,
+                    code: status.fault,
+                });
+            }
+            if done(&status) {
+                return Ok(status);
+            }
+            if Instant::now() + POLL_INTERVAL > deadline {
+                return Err(GripperError::Timeout { operation, timeout });
+            }
+            tokio::time::sleep(POLL_INTERVAL).await;
+        }
+    }
+
+    fn state_of(&self, status: Status) -> GripperState {
+        GripperState {
+            active: status.activation == Activation::Active,
+            width_m: self.config.model.width_of_position(status.position),
+            object: status.object,
+            fault: status.fault,
+        }
+    }
+}
+
+impl Gripper for Robotiq2f {
+    fn max_width_m(&self) -> f64 {
+        self.config.model.stroke_m
+    }
+
+    async fn activate(&mut self, timeout: Duration) -> Result<(), GripperError> {
+        const OPERATION: &str = "activating";
+        let deadline = Instant::now() + timeout;
+        // Clearing rACT first resets a gripper that was active or faulted.
+        self.write(OPERATION, Command::default(), deadline, timeout)
+            .await?;
+        self.poll_until(OPERATION, deadline, timeout, |s| {
+            s.activation == Activation::Reset
+        })
+        .await?;
+        let activate = Command {
+            activate: true,
+            ..Command::default()
+        };
+        self.write(OPERATION, activate, deadline, timeout).await?;
+        self.poll_until(OPERATION, deadline, timeout, |s| {
+            s.activation == Activation::Active
+        })
+        .await?;
+        Ok(())
+    }
+
+    async fn move_jaws(
+        &mut self,
+        jaw_move: JawMove,
+        timeout: Duration,
+    ) -> Result<GripperState, GripperError> {
+        const OPERATION: &str = "moving the jaws";
+        let model = self.config.model;
+        let position = model.position_of_width(jaw_move.width_m).ok_or_else(|| {
+            GripperError::InvalidArgument {
+                field: "width_m",
+                value: jaw_move.width_m,
+                expected: format!("0 to {} m", model.stroke_m),
+            }
+        })?;
+        for (field, value) in [
+            ("speed_m_s", jaw_move.speed_m_s),
+            ("force_n", jaw_move.force_n),
+        ] {
+            if !(value.is_finite() && value >= 0.0) {
+                return Err(GripperError::InvalidArgument {
+                    field,
+                    value,
+                    expected: "a finite value ≥ 0".into(),
+                });
+            }
+        }
+        let deadline = Instant::now() + timeout;
+        if self.read(OPERATION, deadline, timeout).await?.activation != Activation::Active {
+            return Err(GripperError::NotActive {
+                operation: OPERATION,
+            });
+        }
+        let mut command = Command {
+            activate: true,
+            go: false,
+            position,
+            speed: model.speed_byte(jaw_move.speed_m_s),
+            force: model.force_byte(jaw_move.force_n),
+            ..Command::default()
+        };
+        self.write(OPERATION, command, deadline, timeout).await?;
+        command.go = true;
+        self.write(OPERATION, command, deadline, timeout).await?;
+        let status = self
+            .poll_until(OPERATION, deadline, timeout, |s| {
+                s.go && s.requested == position && s.object != ObjectStatus::Moving
+            })
+            .await?;
+        Ok(self.state_of(status))
+    }
+
+    async fn state(&mut self, timeout: Duration) -> Result<GripperState, GripperError> {
+        let deadline = Instant::now() + timeout;
+        let status = self.read("reading the status", deadline, timeout).await?;
+        Ok(self.state_of(status))
+    }
+}

@@ -1,0 +1,18 @@
+//! The robot agent's device layer: drivers for the cell's robot and gripper, each with a
+//! simulator that speaks the device's own protocol over a real socket, so that everything
+//! above the drivers runs unchanged against either.
+//!
+//! - [`rmi`]: FANUC Remote Motion Interface (JSON over TCP), driver and simulated controller.
+//! - [`gripper`]: the [`gripper::Gripper`] trait, the Robotiq 2F Modbus TCP driver and its
+//!   simulator.
+//! - [`simulator`]: what the simulators share: their start-up error, configuration files,
+//!   the shutdown signal.
+//!
+//! Units are SI (metres, radians, seconds) everywhere except at a device's edge, and each
+//! conversion lives in one place: `rmi::xyzwpr` for FANUC's millimetres and degrees,
+//! `gripper::robotiq` for the gripper's position, speed and force bytes. The planner crate
+//! supplies poses and the arm's kinematics; it never depends on this crate.
+
+pub mod gripper;
+pub mod rmi;
+pub mod simulator;

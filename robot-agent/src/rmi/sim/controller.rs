@@ -1,0 +1,620 @@
+//! The simulated controller's state and its answer to each packet, with no I/O: the session
+//! task in [`super`] feeds it packets and the clock, and writes what it returns.
+
+use std::collections::{BTreeMap, VecDeque};
+use std::time::Duration;
+
+use grasp_planner::math::Pose;
+use grasp_planner::reach::{Joints, RobotModel};
+use serde_json::{Value, json};
+use tokio::time::Instant;
+
+use super::motion::{self, Arm, MotionError};
+use super::{Faults, RmiSimConfig};
+use crate::rmi::ProgramStatus;
+use crate::rmi::wire::{Configuration, Kind, MAX_OUTSTANDING_INSTRUCTIONS, Packet, error_id};
+use crate::rmi::xyzwpr::{JointAngle, Position};
+
+/// An accepted instruction: where it ends and how long it takes (wall time, already scaled
+/// by the time scale and the override).
+#[derive(Debug, Clone)]
+struct Queued {
+    name: String,
+    sequence_id: u32,
+    to: Joints,
+    duration: Duration,
+}
+
+/// The instruction being executed.
+#[derive(Debug, Clone)]
+struct Executing {
+    queued: Queued,
+    from: Joints,
+    /// Wall time still to run.
+    remaining: Duration,
+    /// When it last started running; `None` while held.
+    running_since: Option<Instant>,
+    /// When an injected alarm fires, as wall time left at the start of this segment.
+    alarm_after: Option<Duration>,
+}
+
+/// What the session must do after a step.
+#[derive(Debug, Default)]
+pub struct Output {
+    /// Packets to send, in order.
+    pub packets: Vec<Value>,
+    /// Close the connection after sending them.
+    pub close: bool,
+}
+
+/// The controller.
+#[derive(Debug)]
+pub struct Controller {
+    config: RmiSimConfig,
+    faults: Faults,
+    /// The teach pendant is enabled.
+    pub pendant_enabled: bool,
+    /// Servo power is on.
+    pub servo_ready: bool,
+    alarm: Option<String>,
+    program: ProgramStatus,
+    hold: bool,
+    next_sequence_id: u32,
+    queue: VecDeque<Queued>,
+    executing: Option<Executing>,
+    joints: Joints,
+    uframe: u8,
+    utool: u8,
+    override_percent: u8,
+    din: BTreeMap<u16, bool>,
+    dout: BTreeMap<u16, bool>,
+    instructions_in_session: u32,
+}
+
+impl Controller {
+    /// A controller at `config.home`, not initialized.
+    #[must_use]
+    pub fn new(config: RmiSimConfig) -> Self {
+        let faults = config.faults.clone();
+        Self {
+            pendant_enabled: config.pendant_enabled,
+            servo_ready: config.servo_ready,
+            joints: config.home.to_joints(),
+            config,
+            faults,
+            alarm: None,
+            program: ProgramStatus::Aborted,
+            hold: false,
+            next_sequence_id: 1,
+            queue: VecDeque::new(),
+            executing: None,
+            uframe: 0,
+            utool: 1,
+            override_percent: 100,
+            din: BTreeMap::new(),
+            dout: BTreeMap::new(),
+            instructions_in_session: 0,
+        }
+    }
+
+    /// The arm's joints now (between the ends of the executing motion, by its progress).
+    #[must_use]
+    pub fn joints(&self, now: Instant) -> Joints {
+        match &self.executing {
+            Some(e) => {
+                let total = e.queued.duration.as_secs_f64();
+                let left = remaining(e, now).as_secs_f64();
+                let t = if total > 0.0 { 1.0 - left / total } else { 1.0 };
+                motion::interpolate(&e.from, &e.queued.to, t)
+            }
+            None => self.joints,
+        }
+    }
+
+    /// The tool pose in the base frame now, with the current tool.
+    #[must_use]
+    pub fn base_from_tool(&self, now: Instant) -> Pose {
+        self.arm().base_from_tool(&self.joints(now))
+    }
+
+    /// Sets digital input `port` (the cell's wiring, for tests and the physics cell).
+    pub fn set_din(&mut self, port: u16, on: bool) {
+        self.din.insert(port, on);
+    }
+
+    /// Digital output `port` as last written.
+    #[must_use]
+    pub fn dout(&self, port: u16) -> bool {
+        self.dout.get(&port).copied().unwrap_or(false)
+    }
+
+    /// Raises an alarm now: motion stops where it is, the queue is dropped without replies,
+    /// the program aborts and `FRC_SystemFault` goes to the client.
+    pub fn raise_alarm(&mut self, code: &str, now: Instant) -> Output {
+        let sequence_id = self.executing.as_ref().map(|e| e.queued.sequence_id);
+        self.joints = self.joints(now);
+        self.executing = None;
+        self.queue.clear();
+        self.alarm = Some(code.to_owned());
+        self.program = ProgramStatus::Aborted;
+        self.servo_ready = false;
+        tracing::warn!(code, ?sequence_id, "simulated alarm");
+        let mut packet = json!({"Communication": "FRC_SystemFault"});
+        if let Some(id) = sequence_id {
+            packet["SequenceID"] = json!(id);
+        }
+        Output {
+            packets: vec![packet],
+            close: false,
+        }
+    }
+
+    /// A new session: sequence IDs restart, RMI does not run until `FRC_Initialize`.
+    pub fn start_session(&mut self) {
+        self.instructions_in_session = 0;
+    }
+
+    /// The client went away: RMI stops, like a controller that loses its RMI client.
+    pub fn end_session(&mut self, now: Instant) {
+        self.joints = self.joints(now);
+        self.abort();
+    }
+
+    /// When [`Controller::advance`] has something to do next.
+    #[must_use]
+    pub fn next_event(&self) -> Option<Instant> {
+        let e = self.executing.as_ref()?;
+        let since = e.running_since?;
+        let end = e.remaining.min(e.alarm_after.unwrap_or(Duration::MAX));
+        Some(since + end)
+    }
+
+    /// Runs the clock to `now`: finishes motions (their replies), starts the next, fires an
+    /// injected alarm.
+    pub fn advance(&mut self, now: Instant) -> Output {
+        let mut out = Output::default();
+        loop {
+            self.start_next(now);
+            let Some(e) = &self.executing else {
+                return out;
+            };
+            let Some(since) = e.running_since else {
+                return out;
+            };
+            let elapsed = now.saturating_duration_since(since);
+            if e.alarm_after
+                .is_some_and(|a| elapsed >= a && a < e.remaining)
+            {
+                let code = self.faults.alarm_code.clone();
+                out.packets.extend(self.raise_alarm(&code, now).packets);
+                return out;
+            }
+            if elapsed < e.remaining {
+                return out;
+            }
+            let done = self.executing.take().map(|e| e.queued);
+            if let Some(done) = done {
+                self.joints = done.to;
+                out.packets.push(json!({
+                    "Instruction": done.name, "ErrorID": 0, "SequenceID": done.sequence_id,
+                }));
+            }
+        }
+    }
+
+    /// Answers one packet (without its `\r\n`).
+    pub fn handle(&mut self, bytes: &[u8], now: Instant) -> Output {
+        let mut out = self.advance(now);
+        let packet = match Packet::parse(bytes) {
+            Ok(packet) => packet,
+            Err(e) => {
+                tracing::debug!(error = %e, "unparseable packet");
+                out.packets
+                    .push(json!({"Command": "Unknown", "ErrorID": error_id::INVALID_COMMAND}));
+                return out;
+            }
+        };
+        match packet.kind {
+            Kind::Command => out.packets.push(self.command(&packet, now)),
+            Kind::Instruction => {
+                self.instructions_in_session += 1;
+                if self.faults.drop_after_instructions == Some(self.instructions_in_session) {
+                    self.faults.drop_after_instructions = None;
+                    tracing::warn!(
+                        after = self.instructions_in_session,
+                        "dropping the connection"
+                    );
+                    out.close = true;
+                    return out;
+                }
+                if let Some(reply) = self.instruction(&packet, now) {
+                    out.packets.push(reply);
+                }
+                out.packets.extend(self.advance(now).packets);
+            }
+            Kind::Communication if packet.is("FRC_Disconnect") => {
+                out.packets
+                    .push(json!({"Communication": "FRC_Disconnect", "ErrorID": 0}));
+                out.close = true;
+            }
+            Kind::Communication => out.packets.push(json!({
+                "Communication": packet.name, "ErrorID": error_id::INVALID_COMMAND,
+            })),
+        }
+        out
+    }
+
+    /// Commands that change the program's state; the rest are [`Controller::query`].
+    fn command(&mut self, packet: &Packet, now: Instant) -> Value {
+        let reply = |fields: Value| reply_to(packet, fields);
+        let refuse = |id: u32| refusal(packet, id);
+        let command = packet.name.to_ascii_lowercase();
+        match command.as_str() {
+            "frc_initialize" => match self.initialize() {
+                Ok(()) => reply(json!({"GroupMask": 1})),
+                Err(id) => refuse(id),
+            },
+            "frc_abort" => {
+                if self.program == ProgramStatus::Aborted {
+                    return refuse(error_id::NOT_RUNNING);
+                }
+                self.joints = self.joints(now);
+                self.abort();
+                reply(json!({}))
+            }
+            "frc_pause" => {
+                if self.program != ProgramStatus::Running {
+                    return refuse(error_id::NOT_RUNNING);
+                }
+                self.hold_motion(now);
+                self.program = ProgramStatus::Paused;
+                reply(json!({}))
+            }
+            "frc_continue" => {
+                if self.program != ProgramStatus::Paused || self.hold {
+                    return refuse(if self.hold {
+                        error_id::HOLD
+                    } else {
+                        error_id::CANNOT_RESUME
+                    });
+                }
+                self.program = ProgramStatus::Running;
+                self.resume_motion(now);
+                reply(json!({}))
+            }
+            "frc_reset" => {
+                self.alarm = None;
+                self.hold = false;
+                self.servo_ready = true;
+                reply(json!({}))
+            }
+            _ => self.query(packet, now),
+        }
+    }
+
+    /// Commands that read or write the controller's data.
+    fn query(&mut self, packet: &Packet, now: Instant) -> Value {
+        let reply = |fields: Value| reply_to(packet, fields);
+        let refuse = |id: u32| refusal(packet, id);
+        match packet.name.to_ascii_lowercase().as_str() {
+            "frc_getstatus" => reply(json!({
+                "ServoReady": u8::from(self.servo_ready),
+                "TPMode": u8::from(self.pendant_enabled),
+                "RMIMotionStatus": u8::from(self.executing.is_some()),
+                "ProgramStatus": self.program.code(),
+                "SingleStepMode": 0,
+                "NumberUTool": self.utool,
+                "NumberUFrame": self.uframe,
+                "NextSequenceID": self.next_sequence_id,
+                "Override": self.override_percent,
+            })),
+            "frc_readerror" => reply(json!({"ErrorData": self.alarm.clone().unwrap_or_default()})),
+            "frc_setuframeutool" => {
+                match (
+                    frame_number(packet, "UFrameNumber"),
+                    frame_number(packet, "UToolNumber"),
+                ) {
+                    (Some(f), _) if self.config.user_frame(f).is_none() => {
+                        refuse(error_id::INVALID_UFRAME)
+                    }
+                    (_, Some(t)) if self.config.tool(t).is_none() => {
+                        refuse(error_id::INVALID_UTOOL)
+                    }
+                    (Some(f), Some(t)) if self.queue.is_empty() && self.executing.is_none() => {
+                        self.uframe = f;
+                        self.utool = t;
+                        reply(json!({}))
+                    }
+                    (Some(_), Some(_)) => refuse(error_id::INVALID_STATE),
+                    _ => refuse(error_id::INVALID_VALUE),
+                }
+            }
+            "frc_getuframeutool" => {
+                reply(json!({"UFrameNumber": self.uframe, "UToolNumber": self.utool, "Group": 1}))
+            }
+            "frc_readcartesianposition" => {
+                let uframe = self.config.user_frame(self.uframe).unwrap_or_default();
+                let pose = uframe.inverse() * self.base_from_tool(now);
+                reply(json!({
+                    "TimeTag": 0,
+                    "Configuration": Configuration::nut(self.uframe, self.utool),
+                    "Position": Position::from_pose(&pose),
+                    "Group": 1,
+                }))
+            }
+            "frc_readjointangles" => reply(json!({
+                "TimeTag": 0, "JointAngle": JointAngle::from_joints(&self.joints(now)), "Group": 1,
+            })),
+            "frc_readdin" => match packet
+                .uint("PortNumber")
+                .and_then(|p| u16::try_from(p).ok())
+            {
+                Some(port) => reply(json!({
+                    "PortNumber": port, "PortValue": u8::from(self.din.get(&port).copied().unwrap_or(false)),
+                })),
+                None => refuse(error_id::INVALID_VALUE),
+            },
+            "frc_writedout" => {
+                let port = packet
+                    .uint("PortNumber")
+                    .and_then(|p| u16::try_from(p).ok());
+                let value = match packet.field("PortValue") {
+                    Some(Value::String(s)) if s.eq_ignore_ascii_case("ON") => Some(true),
+                    Some(Value::String(s)) if s.eq_ignore_ascii_case("OFF") => Some(false),
+                    _ => None,
+                };
+                match (port, value) {
+                    (Some(port), Some(on)) => {
+                        self.dout.insert(port, on);
+                        reply(json!({}))
+                    }
+                    _ => refuse(error_id::INVALID_VALUE),
+                }
+            }
+            "frc_setoverride" => match packet.uint("Value").and_then(|v| u8::try_from(v).ok()) {
+                Some(v @ 1..=100) => {
+                    self.override_percent = v;
+                    reply(json!({}))
+                }
+                _ => refuse(error_id::INVALID_OVERRIDE),
+            },
+            _ => refuse(error_id::INVALID_COMMAND),
+        }
+    }
+
+    fn initialize(&mut self) -> Result<(), u32> {
+        if self.pendant_enabled {
+            return Err(error_id::PENDANT_ENABLED);
+        }
+        if self.alarm.is_some() {
+            return Err(error_id::INVALID_STATE);
+        }
+        if !self.servo_ready {
+            return Err(error_id::SERVO_OFF);
+        }
+        if self.program != ProgramStatus::Aborted {
+            return Err(error_id::INVALID_STATE);
+        }
+        self.program = ProgramStatus::Running;
+        self.next_sequence_id = 1;
+        self.hold = false;
+        Ok(())
+    }
+
+    fn abort(&mut self) {
+        self.executing = None;
+        self.queue.clear();
+        self.program = ProgramStatus::Aborted;
+        self.hold = false;
+    }
+
+    /// Checks and queues an instruction; the refusal when it is not accepted.
+    fn instruction(&mut self, packet: &Packet, now: Instant) -> Option<Value> {
+        let refuse = |id: u32| {
+            Some(
+                json!({"Instruction": packet.name, "ErrorID": id, "SequenceID": packet.sequence_id().unwrap_or(0)}),
+            )
+        };
+        if self.pendant_enabled {
+            return refuse(error_id::PENDANT_ENABLED);
+        }
+        if !self.servo_ready {
+            return refuse(error_id::SERVO_OFF);
+        }
+        if self.program == ProgramStatus::Aborted {
+            return refuse(error_id::NOT_RUNNING);
+        }
+        if self.hold {
+            return refuse(error_id::HOLD);
+        }
+        if self.queue.len() + usize::from(self.executing.is_some()) >= MAX_OUTSTANDING_INSTRUCTIONS
+        {
+            return refuse(error_id::BUFFER_FULL);
+        }
+        if packet.sequence_id() != Some(self.next_sequence_id) {
+            // A gap holds RMI until FRC_Reset.
+            self.hold_motion(now);
+            self.hold = true;
+            self.program = ProgramStatus::Paused;
+            return refuse(error_id::BAD_SEQUENCE_ID);
+        }
+        let from = self.queue.back().map_or_else(
+            || self.executing.as_ref().map_or(self.joints, |e| e.queued.to),
+            |q| q.to,
+        );
+        let (to, duration) = match self.plan(packet, &from) {
+            Ok(plan) => plan,
+            Err(id) => return refuse(id),
+        };
+        let scale = self.config.time_scale * 100.0 / f64::from(self.override_percent);
+        self.queue.push_back(Queued {
+            name: packet.name.clone(),
+            sequence_id: self.next_sequence_id,
+            to,
+            duration: duration.mul_f64(scale),
+        });
+        self.next_sequence_id += 1;
+        None
+    }
+
+    /// Where an instruction ends and how long it takes at 100 % override, simulated time.
+    fn plan(&self, packet: &Packet, from: &Joints) -> Result<(Joints, Duration), u32> {
+        let arm = self.arm();
+        let name = packet.name.to_ascii_lowercase();
+        let unreachable = |e: MotionError| {
+            tracing::debug!(error = %e, "instruction refused");
+            error_id::INVALID_POSITION
+        };
+        match name.as_str() {
+            "frc_linearmotion" | "frc_jointmotion" => {
+                let position: Position = field(packet, "Position")?;
+                if position.non_finite().is_some() {
+                    return Err(error_id::INVALID_VALUE);
+                }
+                let uframe = self.config.user_frame(self.uframe).unwrap_or_default();
+                let target = uframe * position.to_pose();
+                let speed = speed(packet)?;
+                if name == "frc_linearmotion" {
+                    let to = arm.linear_target(from, &target).map_err(unreachable)?;
+                    let duration = match speed_type(packet).as_str() {
+                        "mmsec" => arm.linear_duration(from, &to, speed),
+                        "inchmin" => arm.linear_duration(from, &to, speed * 25.4 / 60.0),
+                        "msec" => Duration::from_secs_f64(speed / 1000.0),
+                        "time" => Duration::from_secs_f64(speed),
+                        _ => return Err(error_id::INVALID_VALUE),
+                    };
+                    Ok((to, duration))
+                } else {
+                    let to = arm.joint_target(from, &target).map_err(unreachable)?;
+                    Ok((to, joint_duration(&arm, packet, from, &to, speed)?))
+                }
+            }
+            "frc_jointmotionjrep" => {
+                let angles: JointAngle = field(packet, "JointAngle")?;
+                if angles.non_finite().is_some() {
+                    return Err(error_id::INVALID_VALUE);
+                }
+                let to = Arm::check_limits(&angles.to_joints()).map_err(unreachable)?;
+                let speed = speed(packet)?;
+                Ok((to, joint_duration(&arm, packet, from, &to, speed)?))
+            }
+            "frc_waittime" => {
+                let seconds = packet
+                    .field("Time")
+                    .and_then(Value::as_f64)
+                    .filter(|t| *t >= 0.0 && t.is_finite());
+                let seconds = seconds.ok_or(error_id::INVALID_VALUE)?;
+                Ok((*from, Duration::from_secs_f64(seconds)))
+            }
+            _ => Err(error_id::INVALID_INSTRUCTION),
+        }
+    }
+
+    fn arm(&self) -> Arm {
+        Arm {
+            model: RobotModel {
+                scene_from_base: Pose::identity(),
+                flange_from_tool: self.config.tool(self.utool).unwrap_or_default(),
+            },
+            limits: self.config.limits,
+        }
+    }
+
+    fn start_next(&mut self, now: Instant) {
+        if self.executing.is_some() || self.program != ProgramStatus::Running || self.hold {
+            return;
+        }
+        let Some(queued) = self.queue.pop_front() else {
+            return;
+        };
+        let alarm_after =
+            (self.faults.alarm_during_sequence_id == Some(queued.sequence_id)).then(|| {
+                self.faults.alarm_during_sequence_id = None;
+                queued.duration / 2
+            });
+        self.executing = Some(Executing {
+            from: self.joints,
+            remaining: queued.duration,
+            queued,
+            running_since: Some(now),
+            alarm_after,
+        });
+    }
+
+    fn hold_motion(&mut self, now: Instant) {
+        if let Some(e) = &mut self.executing {
+            let left = remaining(e, now);
+            let ran = e.remaining.saturating_sub(left);
+            e.alarm_after = e.alarm_after.map(|a| a.saturating_sub(ran));
+            e.remaining = left;
+            e.running_since = None;
+        }
+    }
+
+    fn resume_motion(&mut self, now: Instant) {
+        if let Some(e) = &mut self.executing {
+            e.running_since.get_or_insert(now);
+        }
+    }
+}
+
+fn reply_to(packet: &Packet, fields: Value) -> Value {
+    let mut reply = json!({"Command": packet.name, "ErrorID": 0});
+    if let (Some(reply), Value::Object(fields)) = (reply.as_object_mut(), fields) {
+        reply.extend(fields);
+    }
+    reply
+}
+
+fn refusal(packet: &Packet, error_id: u32) -> Value {
+    json!({"Command": packet.name, "ErrorID": error_id})
+}
+
+fn frame_number(packet: &Packet, key: &str) -> Option<u8> {
+    packet.uint(key).and_then(|v| u8::try_from(v).ok())
+}
+
+fn remaining(e: &Executing, now: Instant) -> Duration {
+    match e.running_since {
+        Some(since) => e
+            .remaining
+            .saturating_sub(now.saturating_duration_since(since)),
+        None => e.remaining,
+    }
+}
+
+fn field<T: serde::de::DeserializeOwned>(packet: &Packet, key: &str) -> Result<T, u32> {
+    let value = packet.field(key).ok_or(error_id::INVALID_VALUE)?;
+    serde_json::from_value(value.clone()).map_err(|_| error_id::INVALID_VALUE)
+}
+
+fn speed_type(packet: &Packet) -> String {
+    packet
+        .field("SpeedType")
+        .and_then(Value::as_str)
+        .unwrap_or_default()
+        .to_ascii_lowercase()
+}
+
+/// `Speed`: an unsigned 16-bit integer above 0.
+fn speed(packet: &Packet) -> Result<f64, u32> {
+    match packet.uint("Speed") {
+        Some(v @ 1..=65535) => Ok(v as f64),
+        _ => Err(error_id::INVALID_VALUE),
+    }
+}
+
+fn joint_duration(
+    arm: &Arm,
+    packet: &Packet,
+    from: &Joints,
+    to: &Joints,
+    speed: f64,
+) -> Result<Duration, u32> {
+    match speed_type(packet).as_str() {
+        "percent" if speed <= 100.0 => Ok(arm.joint_duration(from, to, speed)),
+        "msec" => Ok(Duration::from_secs_f64(speed / 1000.0)),
+        "time" => Ok(Duration::from_secs_f64(speed)),
+        _ => Err(error_id::INVALID_VALUE),
+    }
+}
