@@ -154,14 +154,37 @@ pub async fn read_packet<R: AsyncBufRead + Unpin>(
     }
 }
 
-/// Writes `packet` followed by `\r\n`.
+/// The bytes of `packet` with its `\r\n`. The family key (`Command`, `Communication` or
+/// `Instruction`) goes first, as RMI requires; `serde_json` would sort it among the others.
+#[must_use]
+pub fn encode(packet: &Value) -> Vec<u8> {
+    let mut text = String::from("{");
+    if let Value::Object(fields) = packet {
+        let family = [Kind::Command, Kind::Communication, Kind::Instruction]
+            .into_iter()
+            .find_map(|k| fields.get_key_value(k.key()));
+        let rest = fields
+            .iter()
+            .filter(|(k, _)| Some(*k) != family.map(|(f, _)| f));
+        for (n, (key, value)) in family.into_iter().chain(rest).enumerate() {
+            if n > 0 {
+                text.push(',');
+            }
+            text.push_str(&Value::String(key.clone()).to_string());
+            text.push(':');
+            text.push_str(&value.to_string());
+        }
+    }
+    text.push_str("}\r\n");
+    text.into_bytes()
+}
+
+/// Writes `packet` (see [`encode`]).
 pub async fn write_packet<W: AsyncWrite + Unpin>(
     writer: &mut W,
     packet: &Value,
 ) -> std::io::Result<()> {
-    let mut bytes = serde_json::to_vec(packet)?;
-    bytes.extend_from_slice(b"\r\n");
-    writer.write_all(&bytes).await?;
+    writer.write_all(&encode(packet)).await?;
     writer.flush().await
 }
 
@@ -235,6 +258,28 @@ impl Packet {
             _ => return Err(PacketError::Name { key: kind.key() }),
         };
         Ok(Self { kind, name, fields })
+    }
+
+    /// Parses a controller's reply: as [`Packet::parse`], but a reply whose family key is
+    /// not first is still classified by the key it has.
+    pub fn parse_reply(bytes: &[u8]) -> Result<Self, PacketError> {
+        match Self::parse(bytes) {
+            Err(PacketError::FirstKey { found }) => {
+                let fields: Map<String, Value> = serde_json::from_slice(bytes)?;
+                [Kind::Command, Kind::Communication, Kind::Instruction]
+                    .into_iter()
+                    .find_map(|kind| match Self::lookup(&fields, kind.key()) {
+                        Some(Value::String(name)) => Some(Self {
+                            kind,
+                            name: name.clone(),
+                            fields: fields.clone(),
+                        }),
+                        _ => None,
+                    })
+                    .ok_or(PacketError::FirstKey { found })
+            }
+            other => other,
+        }
     }
 
     /// Whether this is the packet `name`, compared case-insensitively (controllers spell
@@ -368,6 +413,24 @@ mod tests {
         assert!(matches!(err, PacketError::FirstKey { found } if found == "ErrorID"));
         assert!(Packet::parse(b"[1,2]").is_err());
         assert!(Packet::parse(br#"{"Instruction":5}"#).is_err());
+    }
+
+    #[test]
+    fn the_family_key_is_written_first() {
+        let packet =
+            serde_json::json!({"SequenceID": 3, "ErrorID": 0, "Instruction": "FRC_WaitTime"});
+        let bytes = encode(&packet);
+        assert!(
+            bytes.starts_with(br#"{"Instruction":"FRC_WaitTime","#),
+            "{bytes:?}"
+        );
+        assert!(bytes.ends_with(b"}\r\n"));
+        let parsed = Packet::parse(&bytes[..bytes.len() - 2]).unwrap();
+        assert_eq!(parsed.kind, Kind::Instruction);
+        assert_eq!(parsed.sequence_id(), Some(3));
+        let late = br#"{"ErrorID":0,"Instruction":"FRC_WaitTime","SequenceID":3}"#;
+        assert!(Packet::parse(late).is_err());
+        assert_eq!(Packet::parse_reply(late).unwrap().kind, Kind::Instruction);
     }
 
     #[test]

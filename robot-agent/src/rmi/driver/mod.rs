@@ -298,23 +298,10 @@ impl RmiDriver {
                 detail: detail.clone(),
             });
         }
-        // The family key goes first: a controller classifies packets by their first key.
-        let mut text =
-            serde_json::to_string(&json!({kind.key(): name})).map_err(|e| RmiError::Io {
-                command: name,
-                source: e.into(),
-            })?;
-        if !body.is_empty() {
-            let rest = serde_json::to_string(&Value::Object(body)).map_err(|e| RmiError::Io {
-                command: name,
-                source: e.into(),
-            })?;
-            text.pop();
-            text.push(',');
-            text.push_str(&rest[1..]);
-        }
-        text.push_str("\r\n");
-        tokio::io::AsyncWriteExt::write_all(&mut self.writer, text.as_bytes())
+        let mut packet = body;
+        packet.insert(kind.key().into(), Value::String(name.into()));
+        let bytes = wire::encode(&Value::Object(packet));
+        tokio::io::AsyncWriteExt::write_all(&mut self.writer, &bytes)
             .await
             .map_err(|source| RmiError::Io {
                 command: name,
@@ -424,7 +411,7 @@ async fn request_session_port(connect_addr: SocketAddr) -> Result<u16, RmiError>
             command: COMMAND,
             detail: "closed before replying".into(),
         })?;
-    let reply = Packet::parse(&bytes).map_err(|e| RmiError::BadValue {
+    let reply = Packet::parse_reply(&bytes).map_err(|e| RmiError::BadValue {
         command: COMMAND,
         field: "reply",
         value: e.to_string(),
@@ -447,7 +434,7 @@ async fn read_packets(
 ) {
     loop {
         let event = match wire::read_packet(&mut reader).await {
-            Ok(Some(bytes)) => match Packet::parse(&bytes) {
+            Ok(Some(bytes)) => match Packet::parse_reply(&bytes) {
                 Ok(packet) => Incoming::Packet(packet),
                 Err(e) => Incoming::Malformed(e.to_string()),
             },

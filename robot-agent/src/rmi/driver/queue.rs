@@ -187,7 +187,11 @@ impl RmiDriver {
             );
             return Ok(Recovery::Continued);
         }
-        self.command("FRC_Abort", json!({}), left()).await?;
+        match self.command("FRC_Abort", json!({}), left()).await {
+            // A program the fault already aborted cannot be aborted again.
+            Ok(_) | Err(RmiError::Rejected { .. }) => {}
+            Err(other) => return Err(other),
+        }
         self.initialize(left()).await?;
         tracing::info!("RMI recovered by abort and initialize");
         Ok(Recovery::Reinitialized)

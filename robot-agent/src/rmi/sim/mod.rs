@@ -25,6 +25,7 @@ use grasp_planner::math::Pose;
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use tokio::io::BufReader;
+use tokio::net::tcp::{OwnedReadHalf, OwnedWriteHalf};
 use tokio::net::{TcpListener, TcpStream};
 use tokio::sync::{Notify, mpsc};
 use tokio::task::JoinHandle;
@@ -362,18 +363,24 @@ async fn serve_sessions(listener: TcpListener, shared: Arc<Shared>) {
         let shared = shared.clone();
         tokio::spawn(async move {
             tracing::info!(%peer, "RMI session start");
-            if let Err(e) = serve_session(stream, &shared).await {
+            stream.set_nodelay(true).ok();
+            let (read_half, mut writer) = stream.into_split();
+            if let Err(e) = serve_session(read_half, &mut writer, &shared).await {
                 tracing::info!(%peer, error = %e, "RMI session ended");
             }
+            // The controller is free before the client sees the connection close.
             shared.controller().end_session(Instant::now());
             shared.busy.store(false, Ordering::SeqCst);
+            drop(writer);
         });
     }
 }
 
-async fn serve_session(stream: TcpStream, shared: &Shared) -> std::io::Result<()> {
-    stream.set_nodelay(true).ok();
-    let (read_half, mut writer) = stream.into_split();
+async fn serve_session(
+    read_half: OwnedReadHalf,
+    writer: &mut OwnedWriteHalf,
+    shared: &Shared,
+) -> std::io::Result<()> {
     let (tx, mut rx) = mpsc::channel(16);
     let reader = tokio::spawn(async move {
         let mut reader = BufReader::new(read_half);
@@ -414,7 +421,7 @@ async fn serve_session(stream: TcpStream, shared: &Shared) -> std::io::Result<()
             },
         };
         for packet in &out.packets {
-            wire::write_packet(&mut writer, packet).await?;
+            wire::write_packet(writer, packet).await?;
         }
         if out.close {
             return Ok(());
