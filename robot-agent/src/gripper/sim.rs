@@ -237,10 +237,12 @@ impl Jaw {
         let old = self.command;
         self.command = new;
         if !new.activate {
+            // Clearing rACT resets the gripper; asking it to move meanwhile is a fault.
             *self = Self {
                 command: new,
                 object_width_m: self.object_width_m,
                 position: self.position,
+                fault: if new.go { 0x07 } else { 0 },
                 ..Self::new(self.config)
             };
             return;
