@@ -75,3 +75,46 @@ pub async fn shutdown_signal() {
         let _ = tokio::signal::ctrl_c().await;
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gripper::sim::GripperSimConfig;
+    use crate::rmi::sim::RmiSimConfig;
+
+    #[test]
+    fn the_default_configurations_round_trip_through_toml() {
+        let rmi = RmiSimConfig::default();
+        let text = toml::to_string(&rmi).unwrap();
+        assert_eq!(toml::from_str::<RmiSimConfig>(&text).unwrap(), rmi);
+        let gripper = GripperSimConfig::default();
+        let text = toml::to_string(&gripper).unwrap();
+        assert_eq!(toml::from_str::<GripperSimConfig>(&text).unwrap(), gripper);
+    }
+
+    /// `text` loaded from a file of its own.
+    fn load(text: &str) -> Result<RmiSimConfig, SimError> {
+        static FILES: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = FILES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let name = format!("grasp-agent-{}-{n}.toml", std::process::id());
+        let path = std::env::temp_dir().join(name);
+        std::fs::write(&path, text).unwrap();
+        let config = load_config(Some(&path));
+        std::fs::remove_file(&path).unwrap();
+        config
+    }
+
+    #[test]
+    fn a_file_overrides_defaults_and_bad_fields_are_named() {
+        let config = load("time_scale = 0.5\n[faults]\ndrop_after_instructions = 3\n").unwrap();
+        assert!((config.time_scale - 0.5).abs() < f64::EPSILON);
+        assert_eq!(config.faults.drop_after_instructions, Some(3));
+        assert_eq!(config.session_port, RmiSimConfig::default().session_port);
+
+        let err = load("time_scael = 0.5\n").unwrap_err();
+        assert!(err.to_string().contains("time_scael"), "{err}");
+        let err = load("time_scale = -1.0\n").unwrap().validate().unwrap_err();
+        assert!(err.to_string().starts_with("time_scale = -1"), "{err}");
+        assert!(load_config::<RmiSimConfig>(None).unwrap() == RmiSimConfig::default());
+    }
+}

@@ -171,3 +171,27 @@ async fn a_driver_on_the_wrong_addresses_gets_the_exception() {
         "{err:?}"
     );
 }
+
+#[tokio::test]
+async fn a_timed_out_move_leaves_the_driver_usable() {
+    let model = RobotiqModel::TWO_F_85;
+    let (_sim, mut gripper) = activated(model, RegisterMap::TCP, 1.0).await;
+    // 85 mm at 20 mm/s takes over four seconds.
+    let err = gripper
+        .close(0.020, 20.0, Duration::from_millis(100))
+        .await
+        .unwrap_err();
+    assert!(
+        matches!(
+            err,
+            GripperError::Timeout {
+                operation: "moving the jaws",
+                ..
+            }
+        ),
+        "{err:?}"
+    );
+    let state = gripper.state(T).await.unwrap();
+    assert_eq!(state.object, ObjectStatus::Moving);
+    assert!(state.width_m < model.stroke_m);
+}

@@ -253,3 +253,17 @@ async fn a_timeout_names_the_command() {
         "{err:?}"
     );
 }
+
+#[tokio::test]
+async fn a_pushed_terminate_ends_the_session() {
+    let sim = start_rmi_with(0.01, |c| c.idle_timeout_s = 0.1).await;
+    let mut driver = ready(&sim).await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let err = driver.status(T).await.unwrap_err();
+    match &err {
+        RmiError::Closed { detail, .. } => assert!(detail.contains("FRC_Terminate"), "{err}"),
+        other => panic!("expected a closed session, got {other:?}"),
+    }
+    // The controller takes the next client.
+    ready(&sim).await.close(T).await.unwrap();
+}

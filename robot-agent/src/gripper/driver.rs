@@ -6,9 +6,11 @@
 use std::net::SocketAddr;
 use std::time::Duration;
 
+use std::borrow::Cow;
+
 use tokio::time::Instant;
-use tokio_modbus::client::{Context, Reader, Writer};
-use tokio_modbus::{Slave, client::tcp};
+use tokio_modbus::client::{Client, Context, tcp};
+use tokio_modbus::{Request, Response, Slave};
 
 use super::robotiq::{
     self, Activation, BLOCK_REGISTERS, Command, ObjectStatus, RegisterMap, RobotiqModel, Status,
@@ -32,34 +34,76 @@ pub struct Robotiq2fConfig {
 }
 
 /// A Robotiq 2F-85 or 2F-140 on Modbus TCP.
+///
+/// A call that times out or breaks the transport drops the connection (a late reply would
+/// otherwise answer the next request); the next call reconnects.
 pub struct Robotiq2f {
     config: Robotiq2fConfig,
-    context: Context,
+    context: Option<Context>,
+}
+
+async fn open(
+    config: &Robotiq2fConfig,
+    deadline: Instant,
+    timeout: Duration,
+) -> Result<Context, GripperError> {
+    tokio::time::timeout_at(
+        deadline,
+        tcp::connect_slave(config.addr, Slave(config.unit_id)),
+    )
+    .await
+    .map_err(|_| GripperError::Timeout {
+        operation: "connecting",
+        timeout,
+    })?
+    .map_err(|source| GripperError::Connect {
+        addr: config.addr,
+        source,
+    })
 }
 
 impl Robotiq2f {
     /// Connects.
     pub async fn connect(config: Robotiq2fConfig, timeout: Duration) -> Result<Self, GripperError> {
-        let context = tokio::time::timeout(
-            timeout,
-            tcp::connect_slave(config.addr, Slave(config.unit_id)),
-        )
-        .await
-        .map_err(|_| GripperError::Timeout {
-            operation: "connecting",
-            timeout,
-        })?
-        .map_err(|source| GripperError::Connect {
-            addr: config.addr,
-            source,
-        })?;
-        Ok(Self { config, context })
+        let context = open(&config, Instant::now() + timeout, timeout).await?;
+        Ok(Self {
+            config,
+            context: Some(context),
+        })
     }
 
     /// The model driven.
     #[must_use]
     pub fn model(&self) -> RobotiqModel {
         self.config.model
+    }
+
+    /// One Modbus request and its response.
+    async fn call(
+        &mut self,
+        operation: &'static str,
+        request: Request<'_>,
+        deadline: Instant,
+        timeout: Duration,
+    ) -> Result<Response, GripperError> {
+        let mut context = match self.context.take() {
+            Some(context) => context,
+            None => open(&self.config, deadline, timeout).await?,
+        };
+        let reply = tokio::time::timeout_at(deadline, context.call(request))
+            .await
+            .map_err(|_| GripperError::Timeout { operation, timeout })?;
+        match reply {
+            Ok(Ok(response)) => {
+                self.context = Some(context);
+                Ok(response)
+            }
+            Ok(Err(code)) => {
+                self.context = Some(context);
+                Err(GripperError::Exception { operation, code })
+            }
+            Err(source) => Err(GripperError::Modbus { operation, source }),
+        }
     }
 
     async fn write(
@@ -70,16 +114,14 @@ impl Robotiq2f {
         timeout: Duration,
     ) -> Result<(), GripperError> {
         let registers = robotiq::to_registers(command.to_bytes());
-        let call = self
-            .context
-            .write_multiple_registers(self.config.registers.command, &registers);
-        let reply = tokio::time::timeout_at(deadline, call)
-            .await
-            .map_err(|_| GripperError::Timeout { operation, timeout })?;
-        match reply {
-            Ok(Ok(())) => Ok(()),
-            Ok(Err(code)) => Err(GripperError::Exception { operation, code }),
-            Err(source) => Err(GripperError::Modbus { operation, source }),
+        let addr = self.config.registers.command;
+        let request = Request::WriteMultipleRegisters(addr, Cow::Borrowed(&registers));
+        match self.call(operation, request, deadline, timeout).await? {
+            Response::WriteMultipleRegisters(a, n) if a == addr && n == BLOCK_REGISTERS => Ok(()),
+            other => Err(GripperError::Unexpected {
+                operation,
+                response: format!("{other:?}"),
+            }),
         }
     }
 
@@ -89,25 +131,24 @@ impl Robotiq2f {
         deadline: Instant,
         timeout: Duration,
     ) -> Result<Status, GripperError> {
-        let call = self
-            .context
-            .read_input_registers(self.config.registers.status, BLOCK_REGISTERS);
-        let reply = tokio::time::timeout_at(deadline, call)
-            .await
-            .map_err(|_| GripperError::Timeout { operation, timeout })?;
-        let words = match reply {
-            Ok(Ok(words)) => words,
-            Ok(Err(code)) => return Err(GripperError::Exception { operation, code }),
-            Err(source) => return Err(GripperError::Modbus { operation, source }),
+        let request = Request::ReadInputRegisters(self.config.registers.status, BLOCK_REGISTERS);
+        let words = match self.call(operation, request, deadline, timeout).await? {
+            Response::ReadInputRegisters(words) => words,
+            other => {
+                return Err(GripperError::Unexpected {
+                    operation,
+                    response: format!("{other:?}"),
+                });
+            }
         };
-        let words: [u16; 3] = words
-            .as_slice()
-            .try_into()
-            .map_err(|_| GripperError::ShortRead {
-                operation,
-                expected: usize::from(BLOCK_REGISTERS),
-                got: words.len(),
-            })?;
+        let words: [u16; 3] =
+            words
+                .as_slice()
+                .try_into()
+                .map_err(|_| GripperError::Unexpected {
+                    operation,
+                    response: format!("{} registers, not {BLOCK_REGISTERS}", words.len()),
+                })?;
         Ok(Status::from_bytes(robotiq::from_registers(words)))
     }
 

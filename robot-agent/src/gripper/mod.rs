@@ -136,15 +136,13 @@ pub enum GripperError {
         /// The exception.
         code: tokio_modbus::ExceptionCode,
     },
-    /// A status read returned the wrong number of registers.
-    #[error("{operation}: expected {expected} registers, got {got}")]
-    ShortRead {
+    /// The device answered something other than what was asked.
+    #[error("{operation}: unexpected response {response}")]
+    Unexpected {
         /// What was being done.
         operation: &'static str,
-        /// Registers asked for.
-        expected: usize,
-        /// Registers received.
-        got: usize,
+        /// The response received.
+        response: String,
     },
     /// The call's timeout passed.
     #[error("{operation}: not done within {timeout:?}")]

@@ -2,7 +2,7 @@
 //!
 //! A background task owns the socket's read half and hands each packet to the driver through
 //! a bounded channel, so a timeout never cuts a packet in half. Commands are sent one at a
-//! time and answered in order; instructions ([`queue`]) are pipelined, at most
+//! time and answered in order; instructions ([`RmiDriver::queue`]) are pipelined, at most
 //! [`MAX_OUTSTANDING_INSTRUCTIONS`](super::wire::MAX_OUTSTANDING_INSTRUCTIONS) at once, with consecutive sequence IDs. Their replies
 //! arrive when the motion has been executed and are collected whenever the driver reads.
 
