@@ -5,6 +5,18 @@
 use std::net::SocketAddr;
 use std::path::Path;
 
+/// The longest simulated duration a simulator accepts, seconds (an `FRC_WaitTime`, an idle
+/// timeout, an activation): about 11.6 days, so that scaled durations stay far inside the
+/// clock's range.
+pub const MAX_DURATION_S: f64 = 1e6;
+
+/// The largest time scale a simulator accepts (wall seconds per simulated second).
+pub const MAX_TIME_SCALE: f64 = 1e3;
+
+/// The slowest speed limit a simulator accepts, in its unit per second (°/s, m/s): slower
+/// ones would make motions outlast [`MAX_DURATION_S`] many times over.
+pub const MIN_SPEED_LIMIT: f64 = 1e-3;
+
 /// Why a simulator cannot start.
 #[derive(Debug, thiserror::Error)]
 pub enum SimError {

@@ -176,6 +176,9 @@ async fn malformed_packets_are_answered_and_the_session_goes_on() {
         assert_eq!(reply["Command"], "Unknown", "{bad} → {reply}");
         assert_eq!(reply["ErrorID"], error_id::INVALID_COMMAND);
     }
+    // Values a clock cannot hold are refused, not fatal.
+    let forever = raw.call(&wait_time(1, 1e300)).await;
+    assert_eq!(forever["ErrorID"], error_id::INVALID_VALUE, "{forever}");
     let unknown = raw.call(r#"{"Command":"FRC_MakeCoffee"}"#).await;
     assert_eq!(unknown["ErrorID"], error_id::INVALID_COMMAND);
     // Spaces around colons and a name in other case are still RMI.

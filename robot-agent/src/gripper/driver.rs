@@ -65,7 +65,7 @@ async fn open(
 impl Robotiq2f {
     /// Connects.
     pub async fn connect(config: Robotiq2fConfig, timeout: Duration) -> Result<Self, GripperError> {
-        let context = open(&config, Instant::now() + timeout, timeout).await?;
+        let context = open(&config, crate::deadline_after(timeout), timeout).await?;
         Ok(Self {
             config,
             context: Some(context),
@@ -196,7 +196,7 @@ impl Gripper for Robotiq2f {
 
     async fn activate(&mut self, timeout: Duration) -> Result<(), GripperError> {
         const OPERATION: &str = "activating";
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         // Clearing rACT first resets a gripper that was active or faulted.
         self.write(OPERATION, Command::default(), deadline, timeout)
             .await?;
@@ -242,7 +242,7 @@ impl Gripper for Robotiq2f {
                 });
             }
         }
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         if self.read(OPERATION, deadline, timeout).await?.activation != Activation::Active {
             return Err(GripperError::NotActive {
                 operation: OPERATION,
@@ -268,7 +268,7 @@ impl Gripper for Robotiq2f {
     }
 
     async fn state(&mut self, timeout: Duration) -> Result<GripperState, GripperError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         let status = self.read("reading the status", deadline, timeout).await?;
         Ok(self.state_of(status))
     }

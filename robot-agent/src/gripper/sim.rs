@@ -30,7 +30,7 @@ use tokio_modbus::{ExceptionCode, Request, Response, SlaveRequest};
 use super::robotiq::{
     self, Activation, BLOCK_REGISTERS, Command, ObjectStatus, RegisterMap, RobotiqModel, Status,
 };
-use crate::simulator::SimError;
+use crate::simulator::{MAX_DURATION_S, MAX_TIME_SCALE, MIN_SPEED_LIMIT, SimError};
 
 /// The most registers one Modbus request may read or write.
 const MAX_QUANTITY: u16 = 125;
@@ -71,21 +71,21 @@ impl GripperSimConfig {
             (
                 "time_scale",
                 self.time_scale,
-                self.time_scale >= 0.0,
-                "a finite number ≥ 0",
+                (0.0..=MAX_TIME_SCALE).contains(&self.time_scale),
+                "0 to 1000",
             ),
             (
                 "activation_s",
                 self.activation_s,
-                self.activation_s >= 0.0,
-                "seconds ≥ 0",
+                (0.0..=MAX_DURATION_S).contains(&self.activation_s),
+                "0 to 1e6 seconds",
             ),
             ("model.stroke_m", m.stroke_m, m.stroke_m > 0.0, "metres > 0"),
             (
                 "model.min_speed_m_s",
                 m.min_speed_m_s,
-                m.min_speed_m_s > 0.0,
-                "m/s > 0",
+                m.min_speed_m_s >= MIN_SPEED_LIMIT,
+                "at least 0.001 m/s",
             ),
             (
                 "model.max_speed_m_s",

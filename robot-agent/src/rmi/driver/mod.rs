@@ -63,7 +63,7 @@ impl RmiDriver {
     /// Connects: `FRC_Connect` to `connect_addr` (port 16001 on a controller), then opens the
     /// session on the port the reply names, at the same host.
     pub async fn connect(connect_addr: SocketAddr, timeout: Duration) -> Result<Self, RmiError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         let timed_out = || RmiError::Timeout {
             command: "FRC_Connect",
             timeout,
@@ -242,7 +242,7 @@ impl RmiDriver {
     /// `FRC_Disconnect`.
     pub async fn close(mut self, timeout: Duration) -> Result<(), RmiError> {
         const COMMAND: &str = "FRC_Disconnect";
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         match self.command("FRC_Abort", json!({}), timeout).await {
             // Aborting a session that never initialized is refused; disconnecting still is
             // what the caller wants.
@@ -268,7 +268,7 @@ impl RmiDriver {
         body: Value,
         timeout: Duration,
     ) -> Result<Packet, RmiError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         let body = match body {
             Value::Object(map) => map,
             _ => Map::new(),

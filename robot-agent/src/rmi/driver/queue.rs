@@ -108,7 +108,7 @@ impl RmiDriver {
 
     /// Waits until the instruction `sequence_id` has been executed.
     pub async fn wait(&mut self, sequence_id: u32, timeout: Duration) -> Result<(), RmiError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         loop {
             if let Some(result) = self.finished.remove(&sequence_id) {
                 return result;
@@ -126,7 +126,7 @@ impl RmiDriver {
 
     /// Waits until every instruction sent has been executed; the first failure, if any.
     pub async fn wait_idle(&mut self, timeout: Duration) -> Result<(), RmiError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         while !self.outstanding.is_empty() {
             if let Some(stop) = &self.stopped {
                 return Err(RmiError::Stopped(stop.clone()));
@@ -158,7 +158,7 @@ impl RmiDriver {
     /// `FRC_Initialize`. Instructions the controller never accepted are failed; the next
     /// sequence ID follows the controller's `NextSequenceID`.
     pub async fn recover(&mut self, timeout: Duration) -> Result<Recovery, RmiError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         let left = || deadline.saturating_duration_since(Instant::now());
         self.command("FRC_Reset", json!({}), left()).await?;
         let status = self.status(left()).await?;
@@ -203,7 +203,7 @@ impl RmiDriver {
         mut body: Map<String, Value>,
         timeout: Duration,
     ) -> Result<u32, RmiError> {
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         while self.outstanding.len() >= MAX_OUTSTANDING_INSTRUCTIONS {
             self.pump(name, deadline, timeout).await?;
         }

@@ -36,7 +36,7 @@ pub use motion::Limits;
 
 use super::wire::{self, FrameError, Kind, Packet, error_id};
 use super::xyzwpr::{JointAngle, Position};
-use crate::simulator::SimError;
+use crate::simulator::{MAX_DURATION_S, MAX_TIME_SCALE, MIN_SPEED_LIMIT, SimError};
 
 /// A numbered frame (a tool in the flange frame, or a user frame in the world frame).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -132,30 +132,33 @@ impl RmiSimConfig {
                 expected,
             })
         };
-        if !(self.time_scale.is_finite() && self.time_scale >= 0.0) {
-            return bad(
-                "time_scale",
-                self.time_scale.to_string(),
-                "a finite number ≥ 0",
-            );
+        if !(0.0..=MAX_TIME_SCALE).contains(&self.time_scale) {
+            return bad("time_scale", self.time_scale.to_string(), "0 to 1000");
         }
-        if !(self.idle_timeout_s.is_finite() && self.idle_timeout_s > 0.0) {
+        if !(self.idle_timeout_s > 0.0 && self.idle_timeout_s <= MAX_DURATION_S) {
             return bad(
                 "idle_timeout_s",
                 self.idle_timeout_s.to_string(),
-                "seconds > 0",
+                "seconds, above 0 and at most 1e6",
             );
         }
         let speeds = self.limits.max_joint_speed_deg_s;
-        if let Some(s) = speeds.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
-            return bad("limits.max_joint_speed_deg_s", s.to_string(), "°/s > 0");
+        if let Some(s) = speeds
+            .iter()
+            .find(|s| !(s.is_finite() && **s >= MIN_SPEED_LIMIT))
+        {
+            return bad(
+                "limits.max_joint_speed_deg_s",
+                s.to_string(),
+                "at least 0.001 °/s",
+            );
         }
         let turn = self.limits.max_rotation_speed_deg_s;
-        if !(turn.is_finite() && turn > 0.0) {
+        if !(turn.is_finite() && turn >= MIN_SPEED_LIMIT) {
             return bad(
                 "limits.max_rotation_speed_deg_s",
                 turn.to_string(),
-                "°/s > 0",
+                "at least 0.001 °/s",
             );
         }
         if let Some((field, v)) = self.home.non_finite() {

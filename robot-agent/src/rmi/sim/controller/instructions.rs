@@ -12,6 +12,7 @@ use super::{Controller, Queued};
 use crate::rmi::ProgramStatus;
 use crate::rmi::wire::{MAX_OUTSTANDING_INSTRUCTIONS, Packet, error_id};
 use crate::rmi::xyzwpr::{JointAngle, Position};
+use crate::simulator::MAX_DURATION_S;
 
 impl Controller {
     /// Checks and queues an instruction; the refusal when it is not accepted.
@@ -108,7 +109,7 @@ impl Controller {
                 let seconds = packet
                     .field("Time")
                     .and_then(Value::as_f64)
-                    .filter(|t| *t >= 0.0 && t.is_finite());
+                    .filter(|t| (0.0..=MAX_DURATION_S).contains(t));
                 let seconds = seconds.ok_or(error_id::INVALID_VALUE)?;
                 Ok((*from, Duration::from_secs_f64(seconds)))
             }
