@@ -455,8 +455,11 @@ impl GripperSim {
         self.addr
     }
 
-    /// Puts an object of `width_m` between the fingers, or takes it away (`None`).
+    /// Puts an object of `width_m` between the fingers, or takes it away (`None`). A width
+    /// that is not finite counts as no object; one wider than the stroke is never reached
+    /// (the fingers are already on it when closing starts).
     pub fn set_object_width_m(&self, width_m: Option<f64>) {
+        let width_m = width_m.filter(|w| w.is_finite());
         self.registers
             .jaw()
             .set_object_width_m(width_m, Instant::now());
