@@ -11,6 +11,7 @@ use grasp_agent::rmi::sim::RmiSim;
 use grasp_agent::rmi::wire::error_id;
 use grasp_agent::rmi::{Motion, Recovery, RmiDriver, RmiError, Stop, Termination};
 use grasp_planner::math::Pose;
+use grasp_planner::reach::Joints;
 use nalgebra::{UnitQuaternion, Vector3};
 
 const T: Duration = REPLY_TIMEOUT;
@@ -27,6 +28,20 @@ async fn run(driver: &mut RmiDriver, motion: &Motion) -> u32 {
     let id = driver.queue(motion, Termination::Fine, T).await.unwrap();
     driver.wait(id, T).await.unwrap();
     id
+}
+
+/// A joint move to the planner's `joints` at `speed_percent`.
+fn to_joints(joints: Joints, speed_percent: u8) -> Motion {
+    Motion::Joints {
+        joints,
+        speed_percent,
+    }
+}
+
+/// `joints` with J1 turned by `degrees`.
+fn turned(mut joints: Joints, degrees: f64) -> Joints {
+    joints[0] += degrees.to_radians();
+    joints
 }
 
 fn linear(uframe_from_tool: Pose) -> Motion {
@@ -73,12 +88,8 @@ async fn the_driver_waits_rather_than_send_a_ninth_instruction() {
     let started = Instant::now();
     let mut ids = Vec::new();
     for k in 1..=12 {
-        let mut joints = home;
-        joints[0] = home[0] + (10.0 * f64::from(k % 2)).to_radians();
-        let motion = Motion::Joints {
-            joints,
-            speed_percent: 10,
-        };
+        let joints = turned(home, 10.0 * f64::from(k % 2));
+        let motion = to_joints(joints, 10);
         ids.push(driver.queue(&motion, Termination::Fine, T).await.unwrap());
         assert!(
             driver.outstanding() <= 8,
@@ -158,10 +169,7 @@ async fn a_dropped_connection_fails_the_wait_and_a_new_session_works() {
     let sim = start_rmi_with(0.01, |c| c.faults.drop_after_instructions = Some(1)).await;
     let mut driver = ready(&sim).await;
     let joints = driver.read_joints(T).await.unwrap();
-    let motion = Motion::Joints {
-        joints,
-        speed_percent: 50,
-    };
+    let motion = to_joints(joints, 50);
     let id = driver.queue(&motion, Termination::Fine, T).await.unwrap();
     assert!(matches!(
         driver.wait(id, T).await,
@@ -231,12 +239,8 @@ async fn a_timeout_names_the_command() {
     let sim = start_rmi(rmi_config(1.0)).await;
     let mut driver = ready(&sim).await;
     let joints = driver.read_joints(T).await.unwrap();
-    let mut far = joints;
-    far[0] += 1.0;
-    let motion = Motion::Joints {
-        joints: far,
-        speed_percent: 1,
-    };
+    let far = turned(joints, 57.0);
+    let motion = to_joints(far, 1);
     let id = driver.queue(&motion, Termination::Fine, T).await.unwrap();
     let err = driver
         .wait(id, Duration::from_millis(50))
@@ -266,4 +270,36 @@ async fn a_pushed_terminate_ends_the_session() {
     }
     // The controller takes the next client.
     ready(&sim).await.close(T).await.unwrap();
+}
+
+#[tokio::test]
+async fn a_refusal_behind_running_motions_lets_them_finish() {
+    // The first two moves take 0.27 s each; the third is refused at once.
+    let sim = start_rmi(rmi_config(1.0)).await;
+    let mut driver = ready(&sim).await;
+    let home = driver.read_joints(T).await.unwrap();
+    let to = |joints| to_joints(joints, 10);
+    let first = driver
+        .queue(&to(turned(home, 10.0)), Termination::Fine, T)
+        .await
+        .unwrap();
+    let second = driver.queue(&to(home), Termination::Fine, T).await.unwrap();
+    let mut beyond = home;
+    beyond[0] = 3.5;
+    let third = driver
+        .queue(&to(beyond), Termination::Fine, T)
+        .await
+        .unwrap();
+    driver.wait(first, T).await.unwrap();
+    driver.wait(second, T).await.unwrap();
+    assert!(matches!(
+        driver.wait(third, T).await,
+        Err(RmiError::Stopped(Stop::Refused { error_id, .. })) if error_id == error_id::INVALID_POSITION
+    ));
+    assert_eq!(driver.recover(T).await.unwrap(), Recovery::Continued);
+    assert_eq!(
+        run(&mut driver, &to(turned(home, 10.0))).await,
+        3,
+        "the refused ID is sent again"
+    );
 }

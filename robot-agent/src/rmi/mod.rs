@@ -136,12 +136,11 @@ impl RmiError {
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum Stop {
     /// The controller refused an instruction.
-    #[error("{instruction} (SequenceID {sequence_id}) refused: {}", describe_error_id(*error_id))]
+    #[error("{instruction} refused: {}", describe_error_id(*error_id))]
     Refused {
-        /// The instruction.
+        /// The instruction's name as the refusal gives it (only `ErrorID` of a refusal is
+        /// reliable, so it names no sequence ID).
         instruction: String,
-        /// Its sequence ID (the oldest outstanding: a refusal's own fields are not trusted).
-        sequence_id: u32,
         /// The controller's `ErrorID`.
         error_id: u32,
     },

@@ -55,6 +55,9 @@ pub struct RmiDriver {
     /// Results of answered instructions, until [`RmiDriver::wait`] claims them.
     finished: BTreeMap<u32, Result<(), RmiError>>,
     stopped: Option<Stop>,
+    /// After a refusal, the controller's `NextSequenceID` while its program still runs (0
+    /// when it is held): the instructions below it may still finish.
+    accepted_below: Option<u32>,
     lost: Option<String>,
     configuration: Configuration,
 }
@@ -92,6 +95,7 @@ impl RmiDriver {
             outstanding: BTreeMap::new(),
             finished: BTreeMap::new(),
             stopped: None,
+            accepted_below: None,
             lost: None,
             configuration: Configuration::nut(0, 1),
         })
@@ -104,6 +108,7 @@ impl RmiDriver {
         self.forget_outstanding(&Stop::Aborted);
         self.next_sequence_id = 1;
         self.stopped = None;
+        self.accepted_below = None;
         Ok(())
     }
 

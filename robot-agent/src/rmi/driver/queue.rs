@@ -116,20 +116,47 @@ impl RmiDriver {
             if !self.outstanding.contains_key(&sequence_id) {
                 return Err(RmiError::UnknownSequenceId { sequence_id });
             }
-            if let Some(stop) = &self.stopped {
-                return Err(RmiError::Stopped(stop.clone()));
+            if let Some(stop) = self.stopped.clone()
+                && !self.may_still_run(sequence_id, &stop, deadline).await?
+            {
+                return Err(RmiError::Stopped(stop));
             }
             self.pump("instruction completion", deadline, timeout)
                 .await?;
         }
     }
 
+    /// Whether `sequence_id` may still be executed although motion stopped. Only after a
+    /// refusal: the controller's `NextSequenceID` says which instructions it had accepted,
+    /// and those run on unless the program is held.
+    async fn may_still_run(
+        &mut self,
+        sequence_id: u32,
+        stop: &Stop,
+        deadline: Instant,
+    ) -> Result<bool, RmiError> {
+        if !matches!(stop, Stop::Refused { .. }) {
+            return Ok(false);
+        }
+        if self.accepted_below.is_none() {
+            let status = self
+                .status(deadline.saturating_duration_since(Instant::now()))
+                .await?;
+            let running = status.program_status == ProgramStatus::Running;
+            self.accepted_below = Some(if running { status.next_sequence_id } else { 0 });
+        }
+        let accepted_below = self.accepted_below.unwrap_or(0);
+        Ok(sequence_id < accepted_below)
+    }
+
     /// Waits until every instruction sent has been executed; the first failure, if any.
     pub async fn wait_idle(&mut self, timeout: Duration) -> Result<(), RmiError> {
         let deadline = crate::deadline_after(timeout);
-        while !self.outstanding.is_empty() {
-            if let Some(stop) = &self.stopped {
-                return Err(RmiError::Stopped(stop.clone()));
+        while let Some(oldest) = self.outstanding.keys().next().copied() {
+            if let Some(stop) = self.stopped.clone()
+                && !self.may_still_run(oldest, &stop, deadline).await?
+            {
+                return Err(RmiError::Stopped(stop));
             }
             self.pump("instruction completion", deadline, timeout)
                 .await?;
@@ -181,6 +208,7 @@ impl RmiDriver {
                 self.record(sequence_id, Err(RmiError::Stopped(cause.clone())));
             }
             self.next_sequence_id = next;
+            self.accepted_below = None;
             tracing::info!(
                 next_sequence_id = next,
                 "RMI recovered by reset and continue"
@@ -214,6 +242,8 @@ impl RmiDriver {
         body.insert("SequenceID".into(), json!(sequence_id));
         self.send(Kind::Instruction, name, body).await?;
         self.outstanding.insert(sequence_id, name);
+        // A result left from an earlier use of this ID (before a restart) is stale.
+        self.finished.remove(&sequence_id);
         self.next_sequence_id += 1;
         Ok(sequence_id)
     }
@@ -228,24 +258,21 @@ impl RmiDriver {
             }
             return;
         }
-        // Other fields of an error reply may be garbage: only ErrorID is trusted. Motion
-        // stops; the oldest outstanding instruction carries the error and the rest fail
-        // at recovery unless the controller still executes them.
-        let oldest = self.outstanding.pop_first();
-        let (sequence_id, instruction) = oldest.unwrap_or((0, "instruction"));
+        // Other fields of an error reply may be garbage: only ErrorID is trusted, so the
+        // refusal is not pinned on any one instruction. Motion stops: waits on the
+        // instructions still outstanding fail until `recover`, except for those the
+        // controller goes on to execute, whose replies still count.
         tracing::error!(
-            instruction,
-            sequence_id,
+            instruction = %packet.name,
             error = %describe_error_id(error_id),
             "RMI instruction refused"
         );
-        let stop = Stop::Refused {
-            instruction: instruction.to_owned(),
-            sequence_id,
+        // Each refusal may have changed what still runs (a gap holds the program).
+        self.accepted_below = None;
+        self.stopped.get_or_insert(Stop::Refused {
+            instruction: packet.name.clone(),
             error_id,
-        };
-        self.record(sequence_id, Err(RmiError::Stopped(stop.clone())));
-        self.stopped.get_or_insert(stop);
+        });
     }
 
     fn record(&mut self, sequence_id: u32, result: Result<(), RmiError>) {
