@@ -4,8 +4,16 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{Raw, linear, read_xyzwpr, rmi_config, start_rmi, start_rmi_with, wait_time};
+use common::{
+    Raw, linear, linear_ending, read_xyzwpr, rmi_config, start_rmi, start_rmi_with, wait_time,
+};
 use grasp_agent::rmi::wire::error_id;
+
+/// `xyzwpr` moved down by `mm`.
+fn lowered(mut xyzwpr: [f64; 6], mm: f64) -> [f64; 6] {
+    xyzwpr[2] -= mm;
+    xyzwpr
+}
 
 /// Sends a zero-length `FRC_WaitTime` and checks that it is executed.
 async fn assert_executes(raw: &mut Raw, sequence_id: u32) {
@@ -76,9 +84,7 @@ async fn a_motion_is_answered_when_it_has_been_executed() {
     // 100 mm at 200 mm/s is 0.5 s of motion, 0.25 s of wall time at this scale.
     let sim = start_rmi(rmi_config(0.5)).await;
     let mut raw = Raw::initialized(&sim).await;
-    let start = read_xyzwpr(&mut raw).await;
-    let mut target = start;
-    target[2] -= 100.0;
+    let target = lowered(read_xyzwpr(&mut raw).await, 100.0);
 
     let sent = Instant::now();
     raw.send(&linear(1, target, 200)).await;
@@ -261,4 +267,26 @@ async fn digital_io_follows_the_cell() {
         .call(r#"{"Command":"FRC_WriteDOUT","PortNumber":82,"PortValue":"MAYBE"}"#)
         .await;
     assert_eq!(bad["ErrorID"], error_id::INVALID_VALUE);
+}
+
+#[tokio::test]
+async fn a_cnt_motion_last_in_the_queue_waits_for_the_next() {
+    // 20 mm at 200 mm/s: 0.1 s of motion, 10 ms of wall time.
+    let sim = start_rmi(rmi_config(0.1)).await;
+    let mut raw = Raw::initialized(&sim).await;
+    let start = read_xyzwpr(&mut raw).await;
+    let down = lowered(start, 20.0);
+    raw.send(&linear_ending(1, down, 200, "CNT")).await;
+    let early = raw.recv_within(Duration::from_millis(200)).await;
+    assert!(
+        early.is_none(),
+        "a trailing CNT motion completed: {early:?}"
+    );
+    raw.send(&linear(2, start, 200)).await;
+    let first = raw.recv().await;
+    assert_eq!(first["SequenceID"], 1, "{first}");
+    let second = raw.recv().await;
+    assert_eq!(second["SequenceID"], 2, "{second}");
+    let bad = raw.call(&linear_ending(3, down, 200, "SOMETIMES")).await;
+    assert_eq!(bad["ErrorID"], error_id::INVALID_VALUE, "{bad}");
 }

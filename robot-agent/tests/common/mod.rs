@@ -109,6 +109,17 @@ impl Raw {
         }
     }
 
+    /// The next packet if one comes within `wait`.
+    pub async fn recv_within(&mut self, wait: Duration) -> Option<Value> {
+        let mut byte = [0u8; 1];
+        let peeked = tokio::time::timeout(wait, self.reader.get_mut().peek(&mut byte)).await;
+        match peeked {
+            Ok(_) => self.recv_or_closed().await,
+            Err(_) if !self.reader.buffer().is_empty() => self.recv_or_closed().await,
+            Err(_) => None,
+        }
+    }
+
     /// The next packet.
     pub async fn recv(&mut self) -> Value {
         self.recv_or_closed()
@@ -135,17 +146,27 @@ pub fn wait_time(sequence_id: u32, seconds: f64) -> String {
     format!(r#"{{"Instruction":"FRC_WaitTime","SequenceID":{sequence_id},"Time":{seconds}}}"#)
 }
 
-/// A `FRC_LinearMotion` to XYZWPR at `speed_mm_s`.
+/// A `FRC_LinearMotion` to XYZWPR at `speed_mm_s`, ending FINE.
 pub fn linear(sequence_id: u32, xyzwpr: [f64; 6], speed_mm_s: u32) -> String {
+    linear_ending(sequence_id, xyzwpr, speed_mm_s, "FINE")
+}
+
+/// A `FRC_LinearMotion` to XYZWPR at `speed_mm_s`, ending with `term_type`.
+pub fn linear_ending(
+    sequence_id: u32,
+    xyzwpr: [f64; 6],
+    speed_mm_s: u32,
+    term_type: &str,
+) -> String {
     let [x, y, z, w, p, r] = xyzwpr;
     format!(
         concat!(
             r#"{{"Instruction":"FRC_LinearMotion","SequenceID":{},"#,
             r#""Configuration":{{"UToolNumber":1,"UFrameNumber":0,"Front":1,"Up":1,"Left":0,"Flip":0,"Turn4":0,"Turn5":0,"Turn6":0}},"#,
             r#""Position":{{"X":{},"Y":{},"Z":{},"W":{},"P":{},"R":{},"Ext1":0.0,"Ext2":0.0,"Ext3":0.0}},"#,
-            r#""SpeedType":"mmSec","Speed":{},"TermType":"FINE","TermValue":0}}"#
+            r#""SpeedType":"mmSec","Speed":{},"TermType":"{}","TermValue":0}}"#
         ),
-        sequence_id, x, y, z, w, p, r, speed_mm_s
+        sequence_id, x, y, z, w, p, r, speed_mm_s, term_type
     )
 }
 

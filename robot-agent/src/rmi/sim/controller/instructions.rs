@@ -53,12 +53,17 @@ impl Controller {
             Ok(plan) => plan,
             Err(id) => return refuse(id),
         };
+        let blends = match term_type(packet) {
+            Ok(blends) => blends,
+            Err(id) => return refuse(id),
+        };
         let scale = self.config.time_scale * 100.0 / f64::from(self.override_percent);
         self.queue.push_back(Queued {
             name: packet.name.clone(),
             sequence_id: self.next_sequence_id,
             to,
             duration: duration.mul_f64(scale),
+            blends,
         });
         self.next_sequence_id += 1;
         None
@@ -121,6 +126,18 @@ impl Controller {
 fn field<T: serde::de::DeserializeOwned>(packet: &Packet, key: &str) -> Result<T, u32> {
     let value = packet.field(key).ok_or(error_id::INVALID_VALUE)?;
     serde_json::from_value(value.clone()).map_err(|_| error_id::INVALID_VALUE)
+}
+
+/// Whether `TermType` blends into the next motion (CNT, CR) or stops (FINE, or absent).
+fn term_type(packet: &Packet) -> Result<bool, u32> {
+    let Some(term) = packet.field("TermType") else {
+        return Ok(false);
+    };
+    match term.as_str().map(str::to_ascii_uppercase).as_deref() {
+        Some("FINE") => Ok(false),
+        Some("CNT" | "CR") => Ok(true),
+        _ => Err(error_id::INVALID_VALUE),
+    }
 }
 
 fn speed_type(packet: &Packet) -> String {

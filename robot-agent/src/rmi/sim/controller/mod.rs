@@ -25,6 +25,9 @@ struct Queued {
     sequence_id: u32,
     to: Joints,
     duration: Duration,
+    /// `TermType` CNT or CR: the motion blends into the next, so it is not finished while
+    /// it is last in the queue.
+    blends: bool,
 }
 
 /// The instruction being executed.
@@ -38,6 +41,8 @@ struct Executing {
     running_since: Option<Instant>,
     /// When an injected alarm fires, as wall time left at the start of this segment.
     alarm_after: Option<Duration>,
+    /// A blending motion that reached its end with nothing queued to blend into.
+    parked: bool,
 }
 
 /// What the session must do after a step.
@@ -165,7 +170,7 @@ impl Controller {
     /// When [`Controller::advance`] has something to do next.
     #[must_use]
     pub fn next_event(&self) -> Option<Instant> {
-        let e = self.executing.as_ref()?;
+        let e = self.executing.as_ref().filter(|e| !e.parked)?;
         let since = e.running_since?;
         let end = e.remaining.min(e.alarm_after.unwrap_or(Duration::MAX));
         Some(since + end)
@@ -180,19 +185,31 @@ impl Controller {
             let Some(e) = &self.executing else {
                 return out;
             };
-            let Some(since) = e.running_since else {
-                return out;
-            };
-            let elapsed = now.saturating_duration_since(since);
-            if e.alarm_after
-                .is_some_and(|a| elapsed >= a && a < e.remaining)
-            {
-                let code = self.faults.alarm_code.clone();
-                out.packets.extend(self.raise_alarm(&code, now).packets);
-                return out;
-            }
-            if elapsed < e.remaining {
-                return out;
+            if e.parked {
+                if self.queue.is_empty() {
+                    return out;
+                }
+            } else {
+                let Some(since) = e.running_since else {
+                    return out;
+                };
+                let elapsed = now.saturating_duration_since(since);
+                if e.alarm_after
+                    .is_some_and(|a| elapsed >= a && a < e.remaining)
+                {
+                    let code = self.faults.alarm_code.clone();
+                    out.packets.extend(self.raise_alarm(&code, now).packets);
+                    return out;
+                }
+                if elapsed < e.remaining {
+                    return out;
+                }
+                if e.queued.blends && self.queue.is_empty() {
+                    // A CNT motion last in the queue never completes: it waits at its end
+                    // for a motion to blend into.
+                    self.park();
+                    return out;
+                }
             }
             let done = self.executing.take().map(|e| e.queued);
             if let Some(done) = done {
@@ -438,7 +455,16 @@ impl Controller {
             queued,
             running_since: Some(now),
             alarm_after,
+            parked: false,
         });
+    }
+
+    fn park(&mut self) {
+        if let Some(e) = &mut self.executing {
+            e.parked = true;
+            e.remaining = Duration::ZERO;
+            e.running_since = None;
+        }
     }
 
     fn hold_motion(&mut self, now: Instant) {
