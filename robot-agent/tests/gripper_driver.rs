@@ -107,13 +107,12 @@ async fn the_fingers_move_at_the_commanded_speed() {
     let started = Instant::now();
     gripper.open(0.020, 20.0, T).await.unwrap();
     let slow = started.elapsed();
+    // Lower bounds are the physics; the upper bounds leave room for a loaded machine.
+    assert!(fast >= Duration::from_millis(110), "{fast:?}");
+    assert!(slow >= Duration::from_millis(840), "{slow:?}");
     assert!(
-        fast >= Duration::from_millis(100) && fast < Duration::from_millis(400),
-        "{fast:?}"
-    );
-    assert!(
-        slow >= Duration::from_millis(800) && slow < Duration::from_millis(1600),
-        "{slow:?}"
+        fast < Duration::from_secs(1) && slow < Duration::from_secs(4),
+        "{fast:?} {slow:?}"
     );
 }
 

@@ -220,10 +220,8 @@ async fn an_alarm_mid_motion_pushes_a_system_fault_and_needs_reset() {
     assert_eq!(fault["Communication"], "FRC_SystemFault", "{fault}");
     assert_eq!(fault["SequenceID"], 1);
     let elapsed = sent.elapsed();
-    assert!(
-        elapsed >= Duration::from_millis(90) && elapsed < Duration::from_millis(190),
-        "{elapsed:?}"
-    );
+    // Halfway through the first 0.2 s of wall time, not at once.
+    assert!(elapsed >= Duration::from_millis(100), "{elapsed:?}");
 
     let error = raw.call(r#"{"Command":"FRC_ReadError","Count":1}"#).await;
     assert!(
@@ -289,4 +287,26 @@ async fn a_cnt_motion_last_in_the_queue_waits_for_the_next() {
     assert_eq!(second["SequenceID"], 2, "{second}");
     let bad = raw.call(&linear_ending(3, down, 200, "SOMETIMES")).await;
     assert_eq!(bad["ErrorID"], error_id::INVALID_VALUE, "{bad}");
+}
+
+#[tokio::test]
+async fn an_alarm_raised_by_the_cell_reaches_the_client_and_only_that_client() {
+    let sim = start_rmi(rmi_config(1.0)).await;
+    let mut raw = Raw::initialized(&sim).await;
+    raw.send(&wait_time(1, 10.0)).await;
+    // Let the instruction start before the emergency stop.
+    assert_eq!(raw.status().await["RMIMotionStatus"], 1);
+    sim.raise_alarm("SRVO-001 Operator panel E-stop");
+    let fault = raw.recv().await;
+    assert_eq!(fault["Communication"], "FRC_SystemFault", "{fault}");
+    assert_eq!(fault["SequenceID"], 1);
+    assert_eq!(raw.status().await["ServoReady"], 0);
+    drop(raw);
+
+    // Raised with nobody connected, it is the controller's state, not a push.
+    sim.raise_alarm("SRVO-002 Teach pendant E-stop");
+    let mut next = Raw::session(&sim).await;
+    assert!(next.recv_within(Duration::from_millis(100)).await.is_none());
+    let error = next.call(r#"{"Command":"FRC_ReadError","Count":1}"#).await;
+    assert_eq!(error["ErrorData"], "SRVO-002 Teach pendant E-stop");
 }

@@ -7,6 +7,7 @@ use std::net::SocketAddr;
 use std::time::Duration;
 
 use grasp_agent::rmi::sim::{RmiSim, RmiSimConfig};
+use grasp_agent::rmi::wire::error_id;
 use serde_json::Value;
 use tokio::io::{AsyncBufReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
@@ -54,9 +55,17 @@ impl Raw {
     }
 
     /// `FRC_Connect` on the connect port, then a connection to the session port it names.
+    /// A controller still closing the previous client's session is asked again.
     pub async fn session(sim: &RmiSim) -> Self {
-        let mut connect = Self::connect(sim.connect_addr()).await;
-        let reply = connect.call(r#"{"Communication":"FRC_Connect"}"#).await;
+        let mut reply = Value::Null;
+        for _ in 0..100 {
+            let mut connect = Self::connect(sim.connect_addr()).await;
+            reply = connect.call(r#"{"Communication":"FRC_Connect"}"#).await;
+            if reply["ErrorID"] != error_id::ALREADY_CONNECTED {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
         assert_eq!(reply["ErrorID"], 0, "{reply}");
         let port = reply["PortNumber"].as_u64().expect("PortNumber") as u16;
         Self::connect(SocketAddr::from(([127, 0, 0, 1], port))).await

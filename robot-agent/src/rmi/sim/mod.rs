@@ -363,6 +363,12 @@ async fn serve_sessions(listener: TcpListener, shared: Arc<Shared>) {
             drop(stream);
             continue;
         }
+        // Pushes raised while no client was connected are not the new client's.
+        shared
+            .outbox
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner)
+            .clear();
         let shared = shared.clone();
         tokio::spawn(async move {
             tracing::info!(%peer, "RMI session start");
