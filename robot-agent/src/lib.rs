@@ -2,6 +2,7 @@
 //! simulator that speaks the device's own protocol over a real socket, so that everything
 //! above the drivers runs unchanged against either.
 //!
+//! - [`robot`]: the [`robot::Robot`] trait the pick loop drives, and [`robot::Motion`].
 //! - [`rmi`]: FANUC Remote Motion Interface (JSON over TCP), driver and simulated controller.
 //! - [`gripper`]: the [`gripper::Gripper`] trait, the Robotiq 2F Modbus TCP driver and its
 //!   simulator.
@@ -15,6 +16,7 @@
 
 pub mod gripper;
 pub mod rmi;
+pub mod robot;
 pub mod simulator;
 
 /// The instant `timeout` from now; a timeout too long for the clock waits for ever in

@@ -10,6 +10,7 @@ use common::{REPLY_TIMEOUT, rmi_config, start_rmi, start_rmi_with};
 use grasp_agent::rmi::sim::RmiSim;
 use grasp_agent::rmi::wire::error_id;
 use grasp_agent::rmi::{Motion, Recovery, RmiDriver, RmiError, Stop, Termination};
+use grasp_agent::robot::Robot;
 use grasp_planner::math::Pose;
 use grasp_planner::reach::Joints;
 use nalgebra::{UnitQuaternion, Vector3};
@@ -302,4 +303,29 @@ async fn a_refusal_behind_running_motions_lets_them_finish() {
         3,
         "the refused ID is sent again"
     );
+}
+
+/// Dips the tool by `depth_m` and comes back, through the trait alone, as the pick loop
+/// will; the pose reached at the bottom.
+async fn dip<R: Robot>(robot: &mut R, depth_m: f64) -> Result<Pose, R::Error> {
+    let start = robot.tool_pose(T).await?;
+    let below = Pose::translation(0.0, 0.0, -depth_m) * start;
+    robot.move_to(&linear(below), T).await?;
+    let reached = robot.tool_pose(T).await?;
+    robot.set_digital_output(82, true, T).await?;
+    robot.move_to(&linear(start), T).await?;
+    Ok(reached)
+}
+
+#[tokio::test]
+async fn the_driver_serves_the_robot_trait() {
+    let sim = start_rmi(rmi_config(0.01)).await;
+    let mut driver = ready(&sim).await;
+    let start = Robot::tool_pose(&mut driver, T).await.unwrap();
+    let reached = dip(&mut driver, 0.08).await.unwrap();
+    let depth_m = start.translation.vector.z - reached.translation.vector.z;
+    assert!((depth_m - 0.08).abs() < 1e-6, "dipped {depth_m} m");
+    assert!(sim.with_controller(|c, _| c.dout(82)));
+    let back = Robot::tool_pose(&mut driver, T).await.unwrap();
+    assert!((back.translation.vector - start.translation.vector).norm() < 1e-6);
 }

@@ -18,7 +18,8 @@ use std::time::Duration;
 use grasp_planner::math::Pose;
 use serde_json::{Map, Value, json};
 
-pub use driver::{Motion, Recovery, RmiDriver};
+pub use crate::robot::Motion;
+pub use driver::{Recovery, RmiDriver};
 pub use wire::Configuration;
 
 use wire::describe_error_id;

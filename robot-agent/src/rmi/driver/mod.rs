@@ -21,7 +21,7 @@ use tokio::time::Instant;
 
 mod queue;
 
-pub use queue::{Motion, Recovery};
+pub use queue::Recovery;
 
 use super::wire::{self, Configuration, Kind, Packet};
 use super::xyzwpr::{JointAngle, Position};

@@ -5,7 +5,6 @@
 use std::time::Duration;
 
 use grasp_planner::math::Pose;
-use grasp_planner::reach::Joints;
 use serde_json::{Map, Value, json};
 use tokio::time::Instant;
 
@@ -13,37 +12,10 @@ use super::{MAX_UNCLAIMED_RESULTS, RmiDriver};
 use crate::rmi::wire::{Kind, MAX_OUTSTANDING_INSTRUCTIONS, Packet, describe_error_id};
 use crate::rmi::xyzwpr::{JointAngle, Position};
 use crate::rmi::{ProgramStatus, RmiError, Stop, Termination};
-
-/// A motion instruction.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Motion {
-    /// `FRC_LinearMotion`: the tool along a straight line to `uframe_from_tool`, at
-    /// `speed_m_s` (sent in whole mm/s, 1–65535).
-    Linear {
-        /// The target, metres, in the current user frame.
-        uframe_from_tool: Pose,
-        /// The tool's speed, m/s.
-        speed_m_s: f64,
-    },
-    /// `FRC_JointMotion`: joint-interpolated to `uframe_from_tool`, at `speed_percent`
-    /// (1–100) of the joints' maximum speeds.
-    Joint {
-        /// The target, metres, in the current user frame.
-        uframe_from_tool: Pose,
-        /// Percent of the joints' maximum speeds.
-        speed_percent: u8,
-    },
-    /// `FRC_JointMotionJRep`: to the planner's `joints` (radians).
-    Joints {
-        /// The target joints, radians, planner convention.
-        joints: Joints,
-        /// Percent of the joints' maximum speeds.
-        speed_percent: u8,
-    },
-}
+use crate::robot::Motion;
 
 impl Motion {
-    /// The instruction's name and its body without `SequenceID`.
+    /// The RMI instruction's name and its body without `SequenceID`.
     fn body(
         &self,
         configuration: &crate::rmi::Configuration,
