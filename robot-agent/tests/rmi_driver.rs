@@ -269,7 +269,8 @@ async fn a_pushed_terminate_ends_the_session() {
         RmiError::Closed { detail, .. } => assert!(detail.contains("FRC_Terminate"), "{err}"),
         other => panic!("expected a closed session, got {other:?}"),
     }
-    // The controller takes the next client.
+    // Closing an ended session is not an error; the controller takes the next client.
+    driver.close(T).await.unwrap();
     ready(&sim).await.close(T).await.unwrap();
 }
 

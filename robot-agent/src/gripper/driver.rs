@@ -194,6 +194,8 @@ impl Gripper for Robotiq2f {
         self.config.model.stroke_m
     }
 
+    /// Clears rACT, then sets it and waits for gSTA = 3. Activation runs the fingers through
+    /// their stroke: never activate with an object between them.
     async fn activate(&mut self, timeout: Duration) -> Result<(), GripperError> {
         const OPERATION: &str = "activating";
         let deadline = crate::deadline_after(timeout);

@@ -3,8 +3,13 @@
 //! A background task owns the socket's read half and hands each packet to the driver through
 //! a bounded channel, so a timeout never cuts a packet in half. Commands are sent one at a
 //! time and answered in order; instructions ([`RmiDriver::queue`]) are pipelined, at most
-//! [`MAX_OUTSTANDING_INSTRUCTIONS`](super::wire::MAX_OUTSTANDING_INSTRUCTIONS) at once, with consecutive sequence IDs. Their replies
-//! arrive when the motion has been executed and are collected whenever the driver reads.
+//! [`MAX_OUTSTANDING_INSTRUCTIONS`](super::wire::MAX_OUTSTANDING_INSTRUCTIONS) at once, with
+//! consecutive sequence IDs. Their replies arrive when the motion has been executed and are
+//! collected whenever the driver reads.
+//!
+//! A command reply that arrives after its command timed out is skipped when the next
+//! command has another name; after a timeout on a command that is sent again at once, the
+//! late reply may answer the repeat.
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
@@ -244,9 +249,12 @@ impl RmiDriver {
     }
 
     /// Ends the session: `FRC_Abort` (so RMI gives up program control), then
-    /// `FRC_Disconnect`.
+    /// `FRC_Disconnect`. A session the controller already ended closes without error.
     pub async fn close(mut self, timeout: Duration) -> Result<(), RmiError> {
         const COMMAND: &str = "FRC_Disconnect";
+        if self.lost.is_some() {
+            return Ok(());
+        }
         let deadline = crate::deadline_after(timeout);
         match self.command("FRC_Abort", json!({}), timeout).await {
             // Aborting a session that never initialized is refused; disconnecting still is
