@@ -1,5 +1,5 @@
 //! The robot arm as the pick loop sees it: the [`Robot`] trait and its motion vocabulary,
-//! [`Motion`]. [`RmiDriver`](crate::rmi::RmiDriver) implements it for a FANUC controller,
+//! [`Motion`]. [`RmiDriver`] implements it for a FANUC controller,
 //! real or simulated ([`crate::rmi::sim`]).
 //!
 //! Poses are `uframe_from_tool` (the tool frame in the robot's current user frame), metres;
