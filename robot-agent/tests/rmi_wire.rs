@@ -7,7 +7,17 @@ use std::time::{Duration, Instant};
 use common::{
     Raw, linear, linear_ending, read_xyzwpr, rmi_config, start_rmi, start_rmi_with, wait_time,
 };
+use grasp_agent::rmi::sim::RmiSim;
 use grasp_agent::rmi::wire::error_id;
+
+/// A simulator and a session executing a 30 s `FRC_WaitTime` (sequence ID 1).
+async fn moving() -> (RmiSim, Raw) {
+    let sim = start_rmi(rmi_config(1.0)).await;
+    let mut raw = Raw::initialized(&sim).await;
+    raw.send(&wait_time(1, 30.0)).await;
+    assert_eq!(raw.status().await["RMIMotionStatus"], 1);
+    (sim, raw)
+}
 
 /// `xyzwpr` moved down by `mm`.
 fn lowered(mut xyzwpr: [f64; 6], mm: f64) -> [f64; 6] {
@@ -291,11 +301,7 @@ async fn a_cnt_motion_last_in_the_queue_waits_for_the_next() {
 
 #[tokio::test]
 async fn an_alarm_raised_by_the_cell_reaches_the_client_and_only_that_client() {
-    let sim = start_rmi(rmi_config(1.0)).await;
-    let mut raw = Raw::initialized(&sim).await;
-    raw.send(&wait_time(1, 10.0)).await;
-    // Let the instruction start before the emergency stop.
-    assert_eq!(raw.status().await["RMIMotionStatus"], 1);
+    let (sim, mut raw) = moving().await;
     sim.raise_alarm("SRVO-001 Operator panel E-stop");
     let fault = raw.recv().await;
     assert_eq!(fault["Communication"], "FRC_SystemFault", "{fault}");
@@ -309,4 +315,11 @@ async fn an_alarm_raised_by_the_cell_reaches_the_client_and_only_that_client() {
     assert!(next.recv_within(Duration::from_millis(100)).await.is_none());
     let error = next.call(r#"{"Command":"FRC_ReadError","Count":1}"#).await;
     assert_eq!(error["ErrorData"], "SRVO-002 Teach pendant E-stop");
+}
+
+#[tokio::test]
+async fn dropping_the_simulator_ends_its_session() {
+    let (sim, mut raw) = moving().await;
+    drop(sim);
+    assert!(raw.recv_or_closed().await.is_none());
 }

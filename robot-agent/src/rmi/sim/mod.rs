@@ -215,6 +215,8 @@ struct Shared {
     outbox: Mutex<Vec<serde_json::Value>>,
     wake: Notify,
     busy: AtomicBool,
+    /// The session task, stopped with the simulator.
+    session: Mutex<Option<tokio::task::AbortHandle>>,
     session_port: u16,
     idle_timeout: Duration,
 }
@@ -261,6 +263,7 @@ impl RmiSim {
             outbox: Mutex::new(Vec::new()),
             wake: Notify::new(),
             busy: AtomicBool::new(false),
+            session: Mutex::new(None),
             session_port: session_addr.port(),
         });
         tracing::info!(%connect_addr, %session_addr, "RMI simulator listening");
@@ -310,6 +313,10 @@ impl RmiSim {
 
 impl Drop for RmiSim {
     fn drop(&mut self) {
+        let session = self.shared.session.lock();
+        if let Some(session) = session.unwrap_or_else(PoisonError::into_inner).take() {
+            session.abort();
+        }
         for task in &self.tasks {
             task.abort();
         }
@@ -369,8 +376,9 @@ async fn serve_sessions(listener: TcpListener, shared: Arc<Shared>) {
             .lock()
             .unwrap_or_else(PoisonError::into_inner)
             .clear();
-        let shared = shared.clone();
-        tokio::spawn(async move {
+        let task_shared = shared.clone();
+        let task = tokio::spawn(async move {
+            let shared = task_shared;
             tracing::info!(%peer, "RMI session start");
             stream.set_nodelay(true).ok();
             let (read_half, mut writer) = stream.into_split();
@@ -382,6 +390,10 @@ async fn serve_sessions(listener: TcpListener, shared: Arc<Shared>) {
             shared.busy.store(false, Ordering::SeqCst);
             drop(writer);
         });
+        *shared
+            .session
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner) = Some(task.abort_handle());
     }
 }
 
