@@ -47,6 +47,15 @@ async fn activated(
     (sim, driver)
 }
 
+/// A jaw move to `width_m` at `speed_m_s` with 50 N.
+fn to_width(width_m: f64, speed_m_s: f64) -> JawMove {
+    JawMove {
+        width_m,
+        speed_m_s,
+        force_n: 50.0,
+    }
+}
+
 /// Within one position count of `expected_m`.
 fn assert_width(width_m: f64, expected_m: f64, model: RobotiqModel) {
     let count_m = model.stroke_m / 255.0;
@@ -86,11 +95,7 @@ async fn closing_on_nothing_closes_fully_without_an_object() {
     assert_eq!(closed.object, ObjectStatus::AtPosition);
     assert!(!closed.holds_object());
     assert_width(closed.width_m, 0.0, model);
-    let half = JawMove {
-        width_m: 0.07,
-        speed_m_s: 0.25,
-        force_n: 50.0,
-    };
+    let half = to_width(0.07, 0.25);
     let opened = gripper.move_jaws(half, T).await.unwrap();
     assert_eq!(opened.object, ObjectStatus::AtPosition);
     assert_width(opened.width_m, 0.07, model);
@@ -128,11 +133,7 @@ async fn the_rtu_register_addresses_work_too() {
 async fn bad_requests_are_refused_before_the_wire() {
     let model = RobotiqModel::TWO_F_85;
     let (_sim, mut gripper) = pair(model, RegisterMap::TCP, 0.01).await;
-    let too_wide = JawMove {
-        width_m: 0.1,
-        speed_m_s: 0.1,
-        force_n: 50.0,
-    };
+    let too_wide = to_width(0.1, 0.1);
     assert!(matches!(
         gripper.move_jaws(too_wide, T).await,
         Err(GripperError::InvalidArgument {
@@ -193,4 +194,16 @@ async fn a_timed_out_move_leaves_the_driver_usable() {
     let state = gripper.state(T).await.unwrap();
     assert_eq!(state.object, ObjectStatus::Moving);
     assert!(state.width_m < model.stroke_m);
+}
+
+#[tokio::test]
+async fn an_object_wider_than_the_opening_is_not_between_the_fingers() {
+    let model = RobotiqModel::TWO_F_85;
+    let (sim, mut gripper) = activated(model, RegisterMap::TCP, 0.01).await;
+    let narrow = to_width(0.02, 0.15);
+    gripper.move_jaws(narrow, T).await.unwrap();
+    sim.set_object_width_m(Some(0.05));
+    let closed = gripper.close(0.15, 50.0, T).await.unwrap();
+    assert_eq!(closed.object, ObjectStatus::AtPosition, "{closed:?}");
+    assert_width(closed.width_m, 0.0, model);
 }

@@ -181,7 +181,11 @@ impl Jaw {
             f64::INFINITY
         };
         let closing = m.to > m.from;
-        let contact = self.object_position().filter(|p| closing && *p <= m.to);
+        // The object stops closing fingers that have not passed it yet: one wider than the
+        // opening the motion started from is not between them.
+        let contact = self
+            .object_position()
+            .filter(|p| closing && *p >= m.from - 1e-9 && *p <= m.to);
         let stop = contact.unwrap_or(m.to);
         let reached = if closing {
             m.from + travelled >= stop
@@ -189,7 +193,7 @@ impl Jaw {
             m.from - travelled <= stop
         };
         if reached {
-            self.position = stop.max(if closing { m.from } else { f64::MIN });
+            self.position = stop;
             self.motion = None;
             self.object = if contact.is_some() {
                 ObjectStatus::HeldClosing
