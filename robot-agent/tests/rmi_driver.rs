@@ -330,3 +330,39 @@ async fn the_driver_serves_the_robot_trait() {
     let back = Robot::tool_pose(&mut driver, T).await.unwrap();
     assert!((back.translation.vector - start.translation.vector).norm() < 1e-6);
 }
+
+#[tokio::test]
+async fn a_fault_while_waiting_for_buffer_space_ends_the_wait() {
+    // Eight slow moves fill the buffer; the cell's emergency stop then ends the ninth's wait.
+    let sim = start_rmi(rmi_config(1.0)).await;
+    let mut driver = ready(&sim).await;
+    let home = driver.read_joints(T).await.unwrap();
+    for k in 1..=8 {
+        let joints = turned(home, 5.0 * f64::from(k));
+        driver
+            .queue(&to_joints(joints, 1), Termination::Fine, T)
+            .await
+            .unwrap();
+    }
+    let started = Instant::now();
+    let back = to_joints(home, 1);
+    let ninth = driver.queue(&back, Termination::Fine, T);
+    let (result, ()) = tokio::join!(ninth, async {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        sim.raise_alarm("SRVO-001 Operator panel E-stop");
+    });
+    assert!(
+        matches!(
+            result,
+            Err(RmiError::Stopped(Stop::SystemFault {
+                sequence_id: Some(1)
+            }))
+        ),
+        "{result:?}"
+    );
+    assert!(
+        started.elapsed() < Duration::from_secs(2),
+        "{:?}",
+        started.elapsed()
+    );
+}

@@ -204,11 +204,14 @@ impl RmiDriver {
         timeout: Duration,
     ) -> Result<u32, RmiError> {
         let deadline = crate::deadline_after(timeout);
-        while self.outstanding.len() >= MAX_OUTSTANDING_INSTRUCTIONS {
+        loop {
+            if let Some(stop) = &self.stopped {
+                return Err(RmiError::Stopped(stop.clone()));
+            }
+            if self.outstanding.len() < MAX_OUTSTANDING_INSTRUCTIONS {
+                break;
+            }
             self.pump(name, deadline, timeout).await?;
-        }
-        if let Some(stop) = &self.stopped {
-            return Err(RmiError::Stopped(stop.clone()));
         }
         let sequence_id = self.next_sequence_id;
         body.insert("SequenceID".into(), json!(sequence_id));
