@@ -355,7 +355,7 @@ impl RmiDriver {
             }
             Kind::Communication if packet.is("FRC_SystemFault") => {
                 let sequence_id = packet.sequence_id();
-                tracing::error!(?sequence_id, "RMI system fault");
+                tracing::debug!(?sequence_id, "RMI system fault pushed");
                 self.stopped = Some(Stop::SystemFault { sequence_id });
                 Ok(None)
             }
@@ -364,7 +364,7 @@ impl RmiDriver {
     }
 
     fn lose(&mut self, command: &'static str, detail: String) -> RmiError {
-        tracing::warn!(%detail, "RMI session lost");
+        tracing::debug!(%detail, "RMI session lost");
         self.forget_outstanding(&Stop::Disconnected);
         self.lost.get_or_insert(detail.clone());
         RmiError::Closed { command, detail }

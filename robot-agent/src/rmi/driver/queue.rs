@@ -237,7 +237,7 @@ impl RmiDriver {
         // refusal is not pinned on any one instruction. Motion stops: waits on the
         // instructions still outstanding fail until `recover`, except for those the
         // controller goes on to execute, whose replies still count.
-        tracing::error!(
+        tracing::debug!(
             instruction = %packet.name,
             error = %describe_error_id(error_id),
             "RMI instruction refused"
