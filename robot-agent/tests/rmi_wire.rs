@@ -170,6 +170,14 @@ async fn unreachable_targets_are_refused() {
         .call(&linear(1, [3000.0, 0.0, 300.0, 180.0, 0.0, 0.0], 200))
         .await;
     assert_eq!(far["ErrorID"], error_id::INVALID_POSITION, "{far}");
+    let absurd = raw
+        .call(&linear(
+            1,
+            [1e308, -1e308, 1e300, 1e308, -1e300, 7e307],
+            200,
+        ))
+        .await;
+    assert_eq!(absurd["ErrorID"], error_id::INVALID_POSITION, "{absurd}");
     let joints = r#"{"Instruction":"FRC_JointMotionJRep","SequenceID":1,"JointAngle":{"J1":200.0,"J2":0.0,"J3":0.0,"J4":0.0,"J5":-90.0,"J6":0.0},"SpeedType":"Percent","Speed":50,"TermType":"FINE","TermValue":0}"#;
     let beyond = raw.call(joints).await;
     assert_eq!(beyond["ErrorID"], error_id::INVALID_POSITION, "{beyond}");
