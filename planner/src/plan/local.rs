@@ -27,7 +27,8 @@ pub(super) struct LocalPart {
     points: Vec<[Real; 3]>,
     /// The highest point's height.
     top: Real,
-    /// How squarely the segment faces the approach: its mean normal's component against it.
+    /// The fraction of the segment's points whose normal is within
+    /// [`LocalPart::FACING_ANGLE_RAD`] of facing the approach.
     facing: Real,
 }
 
@@ -50,9 +51,11 @@ impl LocalPart {
     pub const SMOOTH_ANGLE_RAD: Real = 0.61;
     /// The segment holds at most this many points.
     pub const MAX_POINTS: usize = 3000;
-    /// The least [`LocalPart::edge_on`] accepts: the mean normal within 60° of facing the
-    /// approach.
-    pub const MIN_FACING: Real = 0.5;
+    /// The least fraction of facing points [`LocalPart::edge_on`] accepts.
+    pub const MIN_FACING: Real = 0.2;
+    /// A point faces the approach when its normal is within this of the approach's reverse,
+    /// radians (60°).
+    pub const FACING_ANGLE_RAD: Real = std::f64::consts::FRAC_PI_3;
     /// Fewer segment points than this say nothing about the part.
     pub const MIN_POINTS: usize = 10;
     /// The segment reaches at most this much beyond the jaw's stroke from the anchor, metres:
@@ -138,23 +141,27 @@ impl LocalPart {
             .iter()
             .map(|p| p[2])
             .fold(Real::NEG_INFINITY, Real::max);
-        let mean_normal = members
+        let cos_facing = Self::FACING_ANGLE_RAD.cos() as f32;
+        let approach32 = approach.cast::<f32>();
+        let facing = members
             .iter()
-            .map(|&i| to_real_vec(&normals[i]))
-            .sum::<Vector3>()
+            .filter(|&&i| -normals[i].dot(&approach32) >= cos_facing)
+            .count() as Real
             / members.len() as Real;
         Some(Self {
             approach,
             axes: [major, minor],
             points,
             top,
-            facing: -mean_normal.dot(&approach),
+            facing,
         })
     }
 
-    /// Whether the segment is a face seen edge-on from the approach (a box's side): its mean
-    /// normal less than [`LocalPart::MIN_FACING`] against the approach. A jaw across it would
-    /// put one finger inside the part.
+    /// Whether the segment is a face seen edge-on from the approach (a box's side): fewer
+    /// than [`LocalPart::MIN_FACING`] of its points face the approach. A jaw across it would
+    /// put one finger inside the part. (A fraction, not the mean normal: the smooth side of a
+    /// pin seen from all round has a mean normal of about zero, and its top faces the
+    /// approach.)
     pub fn edge_on(&self) -> bool {
         self.facing < Self::MIN_FACING
     }
