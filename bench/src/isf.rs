@@ -5,6 +5,13 @@
 //! 15° (uniform axis), at a uniform start width. Errors respect the pin's symmetries: pose
 //! error is the TCP's distance from the pin axis, angle error the angle between the tool `y`
 //! axis and the pin axis.
+//!
+//! With `--realistic`, the pin lies on a floor and the cloud is what a structured-light sensor
+//! gives: jittered (not gridded) sampling every ~0.5 mm of the pin's upper side and the floor
+//! around it (a partial view from above), Gaussian noise of σ = each `--noise-mm` value on
+//! every coordinate, and normals estimated from the cloud (16 neighbours, oriented to a
+//! viewpoint 0.5 m above). A run succeeds when it is usable and within 1 mm (TCP from the pin
+//! axis) and 2° (tool `y` from the pin axis) of the true grasp.
 
 use std::time::Instant;
 
@@ -28,6 +35,12 @@ pub struct Args {
     /// Seed of the perturbations.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// The pin on a floor, sensor-like sampling and noise, estimated normals, seen from above.
+    #[arg(long)]
+    realistic: bool,
+    /// Noise levels of `--realistic`, σ in mm, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 0.1, 0.3], requires = "realistic")]
+    noise_mm: Vec<f64>,
 }
 
 #[derive(Serialize)]
@@ -53,6 +66,9 @@ const PIN_RADIUS_M: Real = catalogue::DEFAULT_GROOVE_RADIUS_M;
 
 pub fn run(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(args.runs > 0, "--runs must be at least 1");
+    if args.realistic {
+        return run_realistic(args);
+    }
     let gripper = catalogue::builtin("default").context("the default gripper is missing")?;
     let cloud = synthetic::cylinder(PIN_RADIUS_M, 0.07, 0.0003, true);
     let object_points = cloud.len();
@@ -133,6 +149,163 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// One noise level of `--realistic`.
+#[derive(Serialize)]
+struct RealisticReport {
+    noise_mm: f64,
+    runs: usize,
+    object_points: usize,
+    success_fraction: f64,
+    usable_fraction: f64,
+    median_run_ms: f64,
+    p95_run_ms: f64,
+    median_pose_error_mm: f64,
+    median_angle_error_deg: f64,
+}
+
+/// Within these of the true grasp a realistic run succeeds.
+const SUCCESS_POSE_MM: f64 = 1.0;
+const SUCCESS_ANGLE_DEG: f64 = 2.0;
+/// Sampling spacing of the realistic cloud, metres (one point per spacing² on average).
+const REALISTIC_SPACING_M: Real = 0.0005;
+
+fn run_realistic(args: &Args) -> anyhow::Result<()> {
+    let gripper = catalogue::builtin("default").context("the default gripper is missing")?;
+    // The pin lies along y on the floor (z = 0); the grasp is from above, across it.
+    let truth = pose_from_axes(
+        Point3::new(0.0, 0.0, PIN_RADIUS_M),
+        -Vector3::z(),
+        Vector3::x(),
+    )
+    .context("axes")?;
+    let params = IsfParams::default();
+    let mut reports = Vec::new();
+    for &sigma_mm in &args.noise_mm {
+        anyhow::ensure!(
+            sigma_mm.is_finite() && (0.0..=5.0).contains(&sigma_mm),
+            "--noise-mm {sigma_mm} is not in [0, 5]"
+        );
+        let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
+        let cloud = sensor_cloud(&mut rng, sigma_mm * 1e-3)?;
+        let object_points = cloud.len();
+        let surface = ObjectSurface::with_normals_estimated(
+            cloud,
+            16,
+            nalgebra::Point3::new(0.0, 0.0, 0.5),
+            &grasp_planner::Cancel::new(),
+        )?;
+        let (mut times, mut pose_err, mut angle_err) = (vec![], vec![], vec![]);
+        let (mut usable, mut success) = (0usize, 0usize);
+        for _ in 0..args.runs {
+            let offset = random_in_ball(&mut rng) * 0.010;
+            let rotation = random_in_ball(&mut rng) * 15f64.to_radians();
+            let start = IsfStart {
+                scene_from_tool: perturbed(&truth, offset, rotation),
+                width_m: rng.random_range(gripper.d_min_m()..=gripper.d_max_m()),
+            };
+            let t = Instant::now();
+            let r = isf(&surface, &gripper, &start, &params)?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            if r.stop.is_usable() {
+                usable += 1;
+                let tcp = r.scene_from_tool.translation.vector;
+                let pose = tcp.x.hypot(tcp.z - PIN_RADIUS_M) * 1e3;
+                let tool_y = r.scene_from_tool.rotation * Vector3::y();
+                let angle = tool_y.dot(&Vector3::y()).abs().min(1.0).acos().to_degrees();
+                success += usize::from(pose <= SUCCESS_POSE_MM && angle <= SUCCESS_ANGLE_DEG);
+                pose_err.push(pose);
+                angle_err.push(angle);
+            }
+        }
+        reports.push(RealisticReport {
+            noise_mm: sigma_mm,
+            runs: args.runs,
+            object_points,
+            success_fraction: success as f64 / args.runs as f64,
+            usable_fraction: usable as f64 / args.runs as f64,
+            median_run_ms: quantile(&mut times, 0.5),
+            p95_run_ms: quantile(&mut times, 0.95),
+            median_pose_error_mm: quantile(&mut pose_err, 0.5),
+            median_angle_error_deg: quantile(&mut angle_err, 0.5),
+        });
+    }
+    if args.json {
+        println!("{}", serde_json::to_string(&reports)?);
+    } else {
+        println!(
+            "{:>8} {:>6} {:>7} {:>8} {:>7} {:>7} {:>7} {:>8} {:>9}",
+            "noise_mm",
+            "runs",
+            "points",
+            "success",
+            "usable",
+            "med_ms",
+            "p95_ms",
+            "pose_mm",
+            "angle_deg"
+        );
+        for r in &reports {
+            println!(
+                "{:>8.2} {:>6} {:>7} {:>7.1}% {:>6.1}% {:>7.2} {:>7.2} {:>8.2} {:>9.2}",
+                r.noise_mm,
+                r.runs,
+                r.object_points,
+                r.success_fraction * 100.0,
+                r.usable_fraction * 100.0,
+                r.median_run_ms,
+                r.p95_run_ms,
+                r.median_pose_error_mm,
+                r.median_angle_error_deg
+            );
+        }
+    }
+    Ok(())
+}
+
+/// The pin (70 mm long) on a floor as a sensor 0.5 m above sees them: the pin's upper side
+/// (normals within about 100° of up) and the floor within 40 × 50 mm, each sampled at random
+/// every ~[`REALISTIC_SPACING_M`], with Gaussian noise of `sigma_m` on every coordinate and
+/// no normals.
+fn sensor_cloud(rng: &mut ChaCha8Rng, sigma_m: Real) -> anyhow::Result<grasp_planner::PointCloud> {
+    const LENGTH_M: Real = 0.07;
+    const FLOOR_HALF_M: [Real; 2] = [0.040, 0.050];
+    let r = PIN_RADIUS_M;
+    let per_area = 1.0 / (REALISTIC_SPACING_M * REALISTIC_SPACING_M);
+    let mut points = Vec::new();
+    let mut noisy = |p: [Real; 3], rng: &mut ChaCha8Rng| {
+        let n = p.map(|v| v + sigma_m * gaussian(rng));
+        points.push(nalgebra::Point3::new(n[0] as f32, n[1] as f32, n[2] as f32));
+    };
+    // The visible arc: from 10° below the equator on one side over the top to the other.
+    let half_arc = 100f64.to_radians();
+    let pin_points = (2.0 * half_arc * r * LENGTH_M * per_area) as usize;
+    for _ in 0..pin_points {
+        let theta = rng.random_range(-half_arc..=half_arc);
+        let y = rng.random_range(-LENGTH_M / 2.0..=LENGTH_M / 2.0);
+        noisy([r * theta.sin(), y, r + r * theta.cos()], rng);
+    }
+    // The floor, except where the pin hides it (a strip as wide as the pin).
+    let floor_points = (4.0 * FLOOR_HALF_M[0] * FLOOR_HALF_M[1] * per_area) as usize;
+    for _ in 0..floor_points {
+        let (x, y) = (
+            rng.random_range(-FLOOR_HALF_M[0]..=FLOOR_HALF_M[0]),
+            rng.random_range(-FLOOR_HALF_M[1]..=FLOOR_HALF_M[1]),
+        );
+        if x.abs() < r && y.abs() < LENGTH_M / 2.0 {
+            continue;
+        }
+        noisy([x, y, 0.0], rng);
+    }
+    Ok(grasp_planner::PointCloud::new(points)?)
+}
+
+/// A standard normal sample (Box–Muller).
+fn gaussian(rng: &mut impl Rng) -> Real {
+    let u: Real = rng.random_range(Real::EPSILON..1.0);
+    let v: Real = rng.random_range(0.0..1.0);
+    (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
 }
 
 fn rayon_threads() -> usize {
