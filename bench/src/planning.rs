@@ -152,7 +152,12 @@ pub fn run_scenario(
     let mut lift_by_rank = Vec::new();
     if lifts != Lifts::None && !result.grasps.is_empty() {
         let params = LiftParams::default();
+        // The jaw opens as the plan says, as a cell executing it would.
         let test = |g: &grasp_planner::Grasp| {
+            let params = LiftParams {
+                open_width_m: Some(g.open_width_m),
+                ..params
+            };
             lift_test(&sim.scene, gripper, &g.scene_from_tool, g.width_m, &params)
         };
         let outcome = test(&result.grasps[0])?;

@@ -202,6 +202,28 @@ mod tests {
     }
 
     #[test]
+    fn clearance_and_execution_error_reach_the_planner() {
+        let r = plan_request(&v1::PlanGraspsRequest {
+            clearance_m: Some(0.003),
+            execution_error: Some(v1::ExecutionError {
+                position_m: 0.005,
+                angle_rad: 0.08,
+            }),
+            ..v1::PlanGraspsRequest::default()
+        })
+        .unwrap();
+        assert_eq!(r.clearance_m, 0.003);
+        assert_eq!(
+            r.execution_error,
+            ExecutionError {
+                position_m: 0.005,
+                angle_rad: 0.08
+            }
+        );
+        r.validate().unwrap();
+    }
+
+    #[test]
     fn zero_time_budget_means_none() {
         let r = plan_request(&v1::PlanGraspsRequest::default()).unwrap();
         assert_eq!(r.time_budget_s, None);
@@ -218,6 +240,26 @@ mod tests {
         };
         check(|r| r.time_budget_s = f64::NAN, "time_budget_s");
         check(|r| r.time_budget_s = -1.0, "time_budget_s");
+        check(|r| r.clearance_m = Some(-0.001), "clearance_m");
+        check(|r| r.clearance_m = Some(1.0), "clearance_m");
+        check(
+            |r| {
+                r.execution_error = Some(v1::ExecutionError {
+                    position_m: f64::NAN,
+                    angle_rad: 0.0,
+                });
+            },
+            "execution_error.position_m",
+        );
+        check(
+            |r| {
+                r.execution_error = Some(v1::ExecutionError {
+                    position_m: 0.0,
+                    angle_rad: 1.0,
+                });
+            },
+            "execution_error.angle_rad",
+        );
         check(
             |r| r.approach = approach(v(0.0, 0.0, -2.0), None),
             "approach.direction",

@@ -24,8 +24,14 @@ use crate::world::{DT_S, FRICTION, World};
 pub struct LiftParams {
     /// How far back along the approach axis the approach starts, metres.
     pub pregrasp_offset_m: f64,
-    /// The jaw opens this much wider than the grasp width for the approach (up to its limit).
+    /// The jaw opens this much wider than the grasp width for the approach (up to its limit),
+    /// unless `open_width_m` says how wide.
     pub open_margin_m: f64,
+    /// The jaw's opening for the approach, metres, as planned (a planned grasp says how wide
+    /// its jaw must open to clear the part and its neighbours); `None`: the width plus
+    /// `open_margin_m`.
+    #[serde(default)]
+    pub open_width_m: Option<f64>,
     /// Bound on each finger's closing force, newtons.
     pub grip_force_n: f64,
     /// Jaw closing speed, m/s.
@@ -47,6 +53,7 @@ impl Default for LiftParams {
         Self {
             pregrasp_offset_m: 0.05,
             open_margin_m: 0.01,
+            open_width_m: None,
             grip_force_n: 28.0,
             close_speed_m_s: 0.05,
             lift_m: 0.10,
@@ -190,7 +197,10 @@ pub fn lift_test(
             return Err(LiftError::Param(name));
         }
     }
-    let open = (width_m + params.open_margin_m.max(0.0)).min(d_max);
+    let open = params
+        .open_width_m
+        .unwrap_or(width_m + params.open_margin_m.max(0.0))
+        .clamp(width_m, d_max);
     let hand = Hand::new(gripper, open - d0);
     let outcome = |failure, part: Option<usize>| LiftOutcome {
         success: false,

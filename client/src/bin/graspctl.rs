@@ -73,6 +73,16 @@ enum Command {
         /// Name of the frame the cloud's points are in; the reply's poses are in it too.
         #[arg(long, default_value = "base")]
         frame: String,
+        /// Clearance every gripper body keeps from the cloud on the approach and from the
+        /// bin, millimetres (the server's default, 2 mm, when unset).
+        #[arg(long)]
+        clearance_mm: Option<f64>,
+        /// The robot's position error, millimetres: grasps stay clear under it.
+        #[arg(long, default_value_t = 0.0)]
+        execution_error_mm: f64,
+        /// The robot's angle error, degrees: grasps stay clear under it.
+        #[arg(long, default_value_t = 0.0)]
+        execution_error_deg: f64,
     },
     /// List the server's grippers.
     Grippers,
@@ -142,6 +152,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             bin,
             png,
             frame,
+            clearance_mm,
+            execution_error_mm,
+            execution_error_deg,
         } => {
             let points = cloud_file::read_cloud(&cloud)
                 .with_context(|| format!("reading {}", cloud.display()))?;
@@ -160,6 +173,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                         wall_thickness_m: b[6],
                     }
                 }),
+                clearance_m: clearance_mm.map(|mm| mm * 1e-3),
+                execution_error: (execution_error_mm != 0.0 || execution_error_deg != 0.0).then(
+                    || v1::ExecutionError {
+                        position_m: execution_error_mm * 1e-3,
+                        angle_rad: execution_error_deg.to_radians(),
+                    },
+                ),
                 ..Default::default()
             };
             let reply = client.plan(request).await?;
