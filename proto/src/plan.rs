@@ -212,13 +212,14 @@ mod tests {
             ..v1::PlanGraspsRequest::default()
         })
         .unwrap();
-        assert_eq!(r.clearance_m, 0.003);
-        assert_eq!(
-            r.execution_error,
-            ExecutionError {
-                position_m: 0.005,
-                angle_rad: 0.08
-            }
+        // Passed through unchanged, so compared exactly.
+        assert!(r.clearance_m.to_bits() == 0.003f64.to_bits());
+        assert!(
+            r.execution_error
+                == ExecutionError {
+                    position_m: 0.005,
+                    angle_rad: 0.08
+                }
         );
         r.validate().unwrap();
     }
