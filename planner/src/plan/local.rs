@@ -225,3 +225,81 @@ fn bounds(values: impl Iterator<Item = Real>) -> (Real, Real) {
         (lo.min(v), hi.max(v))
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::catalogue;
+    use crate::isf::ObjectSurface;
+    use crate::math::Pose;
+    use crate::plan::PlanRequest;
+    use crate::synthetic;
+
+    /// A 60 × 40 × 20 mm box lying on the floor at the origin (its faces that do not point
+    /// down), and the floor around it.
+    fn box_on_floor() -> ObjectSurface {
+        let part = synthetic::cuboid([0.030, 0.020, 0.010], 0.0015);
+        let normals = part.normals().unwrap();
+        let keep: Vec<usize> = (0..part.len()).filter(|&i| normals[i].z > -0.2).collect();
+        let mut cloud = synthetic::plane(0.08, 0.0, 0.002);
+        cloud.extend(&synthetic::transformed(
+            &part.select(&keep),
+            &Pose::translation(0.0, 0.0, 0.010),
+        ));
+        ObjectSurface::new(cloud).unwrap()
+    }
+
+    fn nearest(surface: &ObjectSurface, p: [f32; 3]) -> usize {
+        surface
+            .index()
+            .nearest(&nalgebra::Point3::from(p))
+            .unwrap()
+            .0
+    }
+
+    #[test]
+    fn a_box_top_reads_as_its_extents_at_its_flanks() {
+        let surface = box_on_floor();
+        let gripper = catalogue::builtin("wide85").unwrap();
+        let request = PlanRequest {
+            bin: Some(crate::BinSpec {
+                inner_min_m: [-0.08, -0.08, 0.0],
+                inner_max_m: [0.08, 0.08, 0.1],
+                wall_thickness_m: 0.01,
+            }),
+            ..PlanRequest::default()
+        };
+        let scene = Scene::prepare(&surface, &gripper, &request).unwrap();
+        let mut seen = Vec::new();
+        let down = -Vector3::z();
+        let anchor = nearest(&surface, [0.012, -0.005, 0.020]);
+        let part = LocalPart::around(&scene, anchor, down, &mut seen).unwrap();
+        assert!(!part.edge_on());
+        // The top face alone: the box's edges end the segment.
+        let x = part.across(&Vector3::x(), gripper.d_max_m()).unwrap();
+        let y = part.across(&Vector3::y(), gripper.d_max_m()).unwrap();
+        assert!((x.extent_m - 0.060).abs() < 0.002, "{x:?}");
+        assert!((y.extent_m - 0.040).abs() < 0.002, "{y:?}");
+        // Centred on the box (it is shorter than the stroke both ways), the minimum flank
+        // depth below its top.
+        for span in [x, y] {
+            assert!(
+                span.centre.x.abs() < 0.002 && span.centre.y.abs() < 0.002,
+                "{span:?}"
+            );
+            let depth = 0.020 - span.centre.z;
+            assert!(
+                (depth - LocalPart::MIN_FLANK_DEPTH_M).abs() < 1e-3,
+                "{span:?}"
+            );
+        }
+        // The main axis is the box's long side.
+        assert!(part.axis(0).x.abs() > 0.99, "{:?}", part.axis(0));
+        // The scratch space is left clear for the next call.
+        assert!(seen.iter().all(|&s| !s));
+        // A side of the box is a face seen edge-on.
+        let side = nearest(&surface, [0.030, 0.0, 0.010]);
+        let part = LocalPart::around(&scene, side, down, &mut seen).unwrap();
+        assert!(part.edge_on());
+    }
+}
