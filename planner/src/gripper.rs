@@ -376,7 +376,7 @@ impl Gripper {
                 None => jaw,
             };
             let motion = axis * f.coupling;
-            let (points, normals) = finger_surface(j, &f.surface)?;
+            let (points, normals) = without_repeats(finger_surface(j, &f.surface)?);
             // Opening moves the finger along sign(coupling)·axis, so its contact normals must
             // face the other way: toward the part between the fingers.
             let opening = axis * f.coupling.signum();
@@ -920,6 +920,26 @@ fn approach_symmetries(
         }
     }
     identity
+}
+
+/// A finger's contact points with exact repeats of a position dropped, the first of each
+/// kept, in order: a repeat adds nothing to the fit but weight, and thousands of copies of
+/// one point (a mesh listing one triangle over and over) make the nearest-neighbour queries
+/// over the surface quadratic.
+fn without_repeats((points, normals): (Vec<Point3>, Vec<Vector3>)) -> (Vec<Point3>, Vec<Vector3>) {
+    let key = |p: &Point3| [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
+    let mut order: Vec<usize> = (0..points.len()).collect();
+    order.sort_by_key(|&i| (key(&points[i]), i));
+    let mut keep = vec![false; points.len()];
+    for (k, &i) in order.iter().enumerate() {
+        keep[i] = k == 0 || key(&points[order[k - 1]]) != key(&points[i]);
+    }
+    points
+        .into_iter()
+        .zip(normals)
+        .zip(keep)
+        .filter_map(|(pn, kept)| kept.then_some(pn))
+        .unzip()
 }
 
 /// Mean distance from each point to its nearest other point.

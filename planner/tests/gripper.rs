@@ -219,6 +219,30 @@ fn a_vanishing_mesh_spacing_is_refused_before_sampling() {
     }
 }
 
+/// Regression (found by the proto fuzz test): a mesh listing one triangle 7000 times, at a
+/// spacing so coarse that each triangle gives one point, put 7000 copies of one contact point
+/// on the finger, and the nearest-neighbour queries over them made building the gripper take
+/// over a second. Repeated points are dropped.
+#[test]
+fn repeated_contact_points_are_kept_once() {
+    let mut spec = default_spec();
+    let mut mesh = pad(1e300);
+    mesh.triangles = mesh.triangles.repeat(3500);
+    spec.fingers[1].surface = SurfaceSpec {
+        mesh: Some(mesh),
+        ..SurfaceSpec::default()
+    };
+    let g = Gripper::new(spec).unwrap();
+    let on_finger = |j: usize| g.surface().iter().filter(|s| s.finger == j).count();
+    // One point per distinct triangle.
+    assert_eq!(on_finger(1), 2);
+    // The other finger's explicit points are all distinct, and all kept.
+    assert_eq!(
+        on_finger(0),
+        default_spec().fingers[0].surface.points_m.len()
+    );
+}
+
 /// Regression: 2000 fingers of modest meshes reached 1.5 GB before the total was checked.
 #[test]
 fn list_sizes_are_bounded_before_anything_is_allocated() {
