@@ -81,13 +81,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         (vec![], vec![], vec![], vec![], vec![]);
     let (mut converged, mut usable) = (0usize, 0usize);
     for _ in 0..args.runs {
-        let offset = random_in_ball(&mut rng) * 0.010;
-        let rotation = random_in_ball(&mut rng) * 15f64.to_radians();
-        let width = rng.random_range(gripper.d_min_m()..=gripper.d_max_m());
-        let start = IsfStart {
-            scene_from_tool: perturbed(&truth, offset, rotation),
-            width_m: width,
-        };
+        let start = perturbed_start(&mut rng, &truth, &gripper);
         let t = Instant::now();
         let r = isf(&surface, &gripper, &start, &params)?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
@@ -199,12 +193,7 @@ fn run_realistic(args: &Args) -> anyhow::Result<()> {
         let (mut times, mut pose_err, mut angle_err) = (vec![], vec![], vec![]);
         let (mut usable, mut success) = (0usize, 0usize);
         for _ in 0..args.runs {
-            let offset = random_in_ball(&mut rng) * 0.010;
-            let rotation = random_in_ball(&mut rng) * 15f64.to_radians();
-            let start = IsfStart {
-                scene_from_tool: perturbed(&truth, offset, rotation),
-                width_m: rng.random_range(gripper.d_min_m()..=gripper.d_max_m()),
-            };
+            let start = perturbed_start(&mut rng, &truth, &gripper);
             let t = Instant::now();
             let r = isf(&surface, &gripper, &start, &params)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
@@ -310,6 +299,21 @@ fn gaussian(rng: &mut impl Rng) -> Real {
 
 fn rayon_threads() -> usize {
     std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
+}
+
+/// A start off `truth` by a uniform offset of at most 10 mm and a turn of at most 15°, at a
+/// uniform width within the gripper's limits.
+fn perturbed_start(
+    rng: &mut impl Rng,
+    truth: &grasp_planner::math::Pose,
+    gripper: &grasp_planner::Gripper,
+) -> IsfStart {
+    let offset = random_in_ball(rng) * 0.010;
+    let rotation = random_in_ball(rng) * 15f64.to_radians();
+    IsfStart {
+        scene_from_tool: perturbed(truth, offset, rotation),
+        width_m: rng.random_range(gripper.d_min_m()..=gripper.d_max_m()),
+    }
 }
 
 /// A uniform sample of the unit ball.

@@ -16,7 +16,7 @@
 #[path = "../../planner/tests/fuzz_support/mod.rs"]
 mod fuzz_support;
 
-use fuzz_support::{bounded, config};
+use fuzz_support::{bounded, byte_edit, config, damage};
 use grasp_planner::cloud::MAX_NORMAL_NEIGHBOURS;
 use grasp_planner::gripper::{MAX_FINGERS, MAX_SURFACE_POINTS};
 use grasp_planner::{Gripper, PlanError, PlanRequest, catalogue};
@@ -603,41 +603,6 @@ fn request() -> impl Strategy<Value = v1::PlanGraspsRequest> {
         )
 }
 
-/// Damage to an encoded message: cut short, a byte changed, or bytes inserted.
-#[derive(Debug, Clone)]
-enum ByteEdit {
-    Truncate(f64),
-    Xor(f64, u8),
-    Insert(f64, Vec<u8>),
-}
-
-fn byte_edit() -> impl Strategy<Value = ByteEdit> {
-    prop_oneof![
-        (0.0..1.0f64).prop_map(ByteEdit::Truncate),
-        (0.0..1.0f64, 1..=255u8).prop_map(|(at, x)| ByteEdit::Xor(at, x)),
-        (0.0..1.0f64, prop::collection::vec(any::<u8>(), 1..8))
-            .prop_map(|(at, b)| ByteEdit::Insert(at, b)),
-    ]
-}
-
-fn damage(mut bytes: Vec<u8>, edit: &ByteEdit) -> Vec<u8> {
-    let at = |f: f64, len: usize| ((len as f64 * f) as usize).min(len);
-    match edit {
-        ByteEdit::Truncate(f) => bytes.truncate(at(*f, bytes.len())),
-        ByteEdit::Xor(f, x) => {
-            if !bytes.is_empty() {
-                let i = at(*f, bytes.len() - 1);
-                bytes[i] ^= x;
-            }
-        }
-        ByteEdit::Insert(f, b) => {
-            let i = at(*f, bytes.len());
-            bytes.splice(i..i, b.iter().copied());
-        }
-    }
-    bytes
-}
-
 proptest! {
     #![proptest_config(config(CASES))]
 
@@ -656,7 +621,7 @@ proptest! {
         request in request(),
         edits in prop::collection::vec(byte_edit(), 1..4),
     ) {
-        let bytes = edits.iter().fold(request.encode_to_vec(), damage);
+        let bytes = damage(request.encode_to_vec(), &edits);
         check(&bytes);
     }
 }

@@ -200,7 +200,8 @@ pub fn lift_test(
     let open = params
         .open_width_m
         .unwrap_or(width_m + params.open_margin_m.max(0.0))
-        .clamp(width_m, d_max);
+        .max(width_m)
+        .min(d_max);
     let hand = Hand::new(gripper, open - d0);
     let outcome = |failure, part: Option<usize>| LiftOutcome {
         success: false,

@@ -241,20 +241,26 @@ pub enum ByteEdit {
     Insert(f64, Vec<u8>),
 }
 
-#[allow(dead_code, reason = "used by the fuzz files that damage files")]
-pub fn byte_edits() -> impl proptest::strategy::Strategy<Value = Vec<ByteEdit>> {
+/// One edit: cut short, a byte changed, or bytes inserted, at a fraction of the length.
+#[allow(dead_code, reason = "used by the fuzz files that damage their input")]
+pub fn byte_edit() -> impl proptest::strategy::Strategy<Value = ByteEdit> {
     use proptest::prelude::*;
-    let edit = prop_oneof![
+    prop_oneof![
         (0.0..1.0f64).prop_map(ByteEdit::Truncate),
         (0.0..1.0f64, 1..=255u8).prop_map(|(at, x)| ByteEdit::Xor(at, x)),
         (0.0..1.0f64, prop::collection::vec(any::<u8>(), 1..8))
             .prop_map(|(at, b)| ByteEdit::Insert(at, b)),
-    ];
-    // Most files stay intact, so that the header's claims are what is tested.
-    prop_oneof![3 => Just(Vec::new()), 1 => prop::collection::vec(edit, 1..3)]
+    ]
 }
 
 #[allow(dead_code, reason = "used by the fuzz files that damage files")]
+pub fn byte_edits() -> impl proptest::strategy::Strategy<Value = Vec<ByteEdit>> {
+    use proptest::prelude::*;
+    // Most files stay intact, so that the header's claims are what is tested.
+    prop_oneof![3 => Just(Vec::new()), 1 => prop::collection::vec(byte_edit(), 1..3)]
+}
+
+#[allow(dead_code, reason = "used by the fuzz files that damage their input")]
 pub fn damage(mut bytes: Vec<u8>, edits: &[ByteEdit]) -> Vec<u8> {
     let at = |f: f64, len: usize| ((len as f64 * f) as usize).min(len);
     for edit in edits {
