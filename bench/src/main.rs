@@ -2,6 +2,7 @@
 //! with `--json`). Every workload is generated from a seed, so runs are comparable.
 
 mod isf;
+mod load;
 mod plan_cmd;
 mod replicas;
 mod serve;
@@ -28,9 +29,13 @@ enum Command {
     /// decode + KD-tree floor measured in the same run; with `--replicas N`, throughput with
     /// 1 and N replica processes through the balancing client.
     Serve(serve::Args),
-    /// One replica process of `serve --replicas` (serves until stdin closes).
+    /// The server under load, as a separate process: a short deadline on heavy clouds, then
+    /// goodput, shed latency and peak memory with few and with many clients against few
+    /// plan slots.
+    Load(load::Args),
+    /// One replica process of `serve --replicas` and `load` (serves until stdin closes).
     #[command(hide = true)]
-    Replica,
+    Replica(replicas::ReplicaArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -38,6 +43,7 @@ fn main() -> anyhow::Result<()> {
         Command::Isf(args) => isf::run(&args),
         Command::Plan(args) => plan_cmd::run(&args),
         Command::Serve(args) => serve::run(&args),
-        Command::Replica => replicas::serve_replica(),
+        Command::Load(args) => load::run(&args),
+        Command::Replica(args) => replicas::serve_replica(&args),
     }
 }

@@ -16,20 +16,49 @@ use serde::Serialize;
 
 use crate::serve::{ms, percentile};
 
+/// How a replica process is configured.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReplicaArgs {
+    /// Plan slots (0: one per core).
+    #[arg(long, default_value_t = 0)]
+    pub slots: usize,
+    /// Queue places; the default queues every caller the throughput benchmark has (it
+    /// measures throughput, not shedding).
+    #[arg(long, default_value_t = 256)]
+    pub queued: usize,
+    /// `--max-inflight-bytes` of the server.
+    #[arg(long, default_value_t = 1 << 30)]
+    pub max_inflight_bytes: usize,
+}
+
+impl Default for ReplicaArgs {
+    fn default() -> Self {
+        Self {
+            slots: 0,
+            queued: 256,
+            max_inflight_bytes: 1 << 30,
+        }
+    }
+}
+
+/// The largest message a replica takes.
+const REPLICA_MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
+
 /// Serves one replica for the benchmark: the real server on 127.0.0.1:0 (both ports), its
 /// bound addresses as one line on stdout, until stdin closes (the benchmark exited or is
 /// done with it).
-pub fn serve_replica() -> anyhow::Result<()> {
+pub fn serve_replica(args: &ReplicaArgs) -> anyhow::Result<()> {
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;
     let config = grasp_server::Config {
         listen: "127.0.0.1:0".parse()?,
         metrics_listen: "127.0.0.1:0".parse()?,
-        max_message_bytes: 256 * 1024 * 1024,
+        max_message_bytes: REPLICA_MAX_MESSAGE_BYTES.min(args.max_inflight_bytes),
+        max_inflight_bytes: args.max_inflight_bytes,
         max_plan_time_s: 60.0,
-        // Queue every caller the benchmark has: it measures throughput, not shedding.
-        max_queued_plans: 256,
+        max_concurrent_plans: args.slots,
+        max_queued_plans: args.queued,
         ..grasp_server::Config::default()
     };
     runtime.block_on(grasp_server::run(
@@ -43,13 +72,13 @@ pub fn serve_replica() -> anyhow::Result<()> {
 }
 
 /// Replica processes; they exit when dropped (their stdin closes).
-struct Fleet {
-    children: Vec<Child>,
-    urls: Vec<String>,
+pub(crate) struct Fleet {
+    pub(crate) children: Vec<Child>,
+    pub(crate) urls: Vec<String>,
 }
 
 impl Fleet {
-    fn start(n: usize) -> anyhow::Result<Self> {
+    pub(crate) fn start(n: usize, args: &ReplicaArgs) -> anyhow::Result<Self> {
         let exe = std::env::current_exe().context("finding this executable")?;
         let mut fleet = Self {
             children: Vec::new(),
@@ -58,6 +87,9 @@ impl Fleet {
         for _ in 0..n {
             let mut child = Command::new(&exe)
                 .arg("replica")
+                .args(["--slots", &args.slots.to_string()])
+                .args(["--queued", &args.queued.to_string()])
+                .args(["--max-inflight-bytes", &args.max_inflight_bytes.to_string()])
                 .stdin(Stdio::piped())
                 .stdout(Stdio::piped())
                 .stderr(Stdio::inherit())
@@ -126,7 +158,7 @@ pub fn run(
     let mut counts = vec![1, replicas];
     counts.dedup();
     for n in counts {
-        let fleet = Fleet::start(n)?;
+        let fleet = Fleet::start(n, &ReplicaArgs::default())?;
         rows.push(runtime.block_on(measure(&fleet.urls, &requests, callers, plans))?);
     }
     if json {

@@ -21,15 +21,11 @@ pub struct Args {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
-    /// Heavy scenes (seeds 1..=N).
-    #[arg(long, default_value_t = 3)]
-    scenes: u64,
+    #[command(flatten)]
+    heavy: Heavy,
     /// Calls per scene (after one warm-up call).
     #[arg(long, default_value_t = 10)]
     calls: usize,
-    /// Grasps wanted per plan.
-    #[arg(long, default_value_t = 10)]
-    n: u32,
     /// Instead of latency: throughput through the balancing client with 1 and with this many
     /// replica processes on this machine (`--scenes` x `--calls` plans each).
     #[arg(long)]
@@ -37,6 +33,17 @@ pub struct Args {
     /// With `--replicas`: plans in flight at once.
     #[arg(long, default_value_t = 4)]
     callers: usize,
+}
+
+/// The workload of the service benchmarks: heavy sim scenes of the default gripper's part.
+#[derive(Debug, Clone, Copy, clap::Args)]
+pub struct Heavy {
+    /// Heavy scenes (seeds 1..=N), planned in turn.
+    #[arg(long, default_value_t = 3)]
+    pub scenes: u64,
+    /// Grasps wanted per plan.
+    #[arg(long, default_value_t = 10)]
+    pub n: u32,
 }
 
 #[derive(Serialize)]
@@ -71,12 +78,15 @@ pub(crate) fn ms(d: Duration) -> f64 {
     d.as_secs_f64() * 1e3
 }
 
-/// The plan requests of heavy scenes seeds 1..=`args.scenes`, and their point counts.
-fn heavy_requests(args: &Args) -> anyhow::Result<(Vec<v1::PlanGraspsRequest>, Vec<f64>)> {
+/// The plan requests of the heavy scenes, and their point counts.
+pub(crate) fn heavy_requests(
+    heavy: &Heavy,
+) -> anyhow::Result<(Vec<v1::PlanGraspsRequest>, Vec<f64>)> {
+    let Heavy { scenes, n } = *heavy;
     let mut requests = Vec::new();
     let mut points = Vec::new();
     let parts = default_parts();
-    for seed in 1..=args.scenes {
+    for seed in 1..=scenes {
         let sim = generate_scene(&scene_config(Preset::Heavy, seed, &parts))?;
         let bin = sim.scene.bin;
         points.push(sim.cloud.len() as f64);
@@ -92,7 +102,7 @@ fn heavy_requests(args: &Args) -> anyhow::Result<(Vec<v1::PlanGraspsRequest>, Ve
             gripper: Some(v1::GripperRef {
                 source: Some(v1::gripper_ref::Source::Name("default".into())),
             }),
-            max_grasps: args.n,
+            max_grasps: n,
             seed,
             bin: Some(v1::BinSpec {
                 inner_min_m: v(bin.inner_min_m),
@@ -111,16 +121,16 @@ fn heavy_requests(args: &Args) -> anyhow::Result<(Vec<v1::PlanGraspsRequest>, Ve
 )]
 pub fn run(args: &Args) -> anyhow::Result<()> {
     anyhow::ensure!(
-        args.scenes > 0 && args.calls > 0 && args.n > 0,
+        args.heavy.scenes > 0 && args.calls > 0 && args.heavy.n > 0,
         "--scenes, --calls and --n must be at least 1"
     );
-    let (requests, mut points) = heavy_requests(args)?;
+    let (requests, mut points) = heavy_requests(&args.heavy)?;
     if let Some(replicas) = args.replicas {
         anyhow::ensure!(
             replicas > 0 && args.callers > 0,
             "--replicas and --callers must be at least 1"
         );
-        let plans = usize::try_from(args.scenes)? * args.calls;
+        let plans = usize::try_from(args.heavy.scenes)? * args.calls;
         return crate::replicas::run(&requests, replicas, args.callers, plans, args.json);
     }
 
@@ -198,9 +208,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let floor_p50 = percentile(&mut floor, 0.5);
     let report = Report {
         preset: "heavy",
-        scenes: args.scenes,
+        scenes: args.heavy.scenes,
         calls: args.calls,
-        n: args.n,
+        n: args.heavy.n,
         median_points: percentile(&mut points, 0.5),
         request_mb: request_bytes as f64 / 1e6,
         e2e_p50_ms: e2e_p50,

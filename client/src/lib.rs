@@ -27,6 +27,8 @@ use tonic_health::pb::{
 pub use balance::EndpointStats;
 use balance::{Ejection, Lease, Pool, lock};
 use target::Target;
+/// The status codes a [`ClientError::Status`] carries.
+pub use tonic::Code;
 
 /// Largest message either way: a multi-million-point cloud with normals.
 const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
@@ -57,6 +59,16 @@ pub enum ClientError {
     /// Not a `source`: the message says it all, once.
     #[error("{}: {}", grasp_code_name(.0.code()), .0.message())]
     Status(tonic::Status),
+    /// A TLS file cannot be read.
+    #[error("--{flag} {path}: {why}")]
+    TlsFile {
+        /// The flag naming the file.
+        flag: String,
+        /// The file.
+        path: String,
+        /// What is wrong.
+        why: String,
+    },
     /// A gripper file does not parse.
     #[error("gripper file {path}: {why}")]
     GripperFile {
@@ -115,6 +127,66 @@ pub struct ClientConfig {
     pub max_ejection: Duration,
     /// How often `dns://` names are resolved again.
     pub resolve_interval: Duration,
+    /// TLS to the servers (then endpoints are `https://`); `None` speaks plain HTTP/2.
+    pub tls: Option<ClientTls>,
+}
+
+/// TLS settings: whom to trust, and the certificate to show a server that asks for one
+/// (mutual TLS).
+#[derive(Debug, Clone, Default)]
+pub struct ClientTls {
+    /// PEM CA certificates the server's certificate must chain to.
+    pub ca_pem: Vec<u8>,
+    /// PEM certificate chain and private key presented to the server (mutual TLS).
+    pub identity: Option<(Vec<u8>, Vec<u8>)>,
+    /// The name the server's certificate must carry, when it is not the endpoint's host.
+    pub domain: Option<String>,
+}
+
+impl ClientTls {
+    /// Reads the PEM files: the CA (`--tls-ca`), and for mutual TLS the client's certificate
+    /// and key (`--tls-cert`, `--tls-key`, both or neither).
+    pub fn from_files(
+        ca: &std::path::Path,
+        cert: Option<&std::path::Path>,
+        key: Option<&std::path::Path>,
+    ) -> Result<Self, ClientError> {
+        let read = |flag: &str, path: &std::path::Path| {
+            std::fs::read(path).map_err(|e| ClientError::TlsFile {
+                flag: flag.to_owned(),
+                path: path.display().to_string(),
+                why: e.to_string(),
+            })
+        };
+        let identity = match (cert, key) {
+            (Some(c), Some(k)) => Some((read("tls-cert", c)?, read("tls-key", k)?)),
+            (None, None) => None,
+            (Some(c), None) | (None, Some(c)) => {
+                return Err(ClientError::TlsFile {
+                    flag: if key.is_none() { "tls-key" } else { "tls-cert" }.to_owned(),
+                    path: c.display().to_string(),
+                    why: "--tls-cert and --tls-key go together (mutual TLS)".to_owned(),
+                });
+            }
+        };
+        Ok(Self {
+            ca_pem: read("tls-ca", ca)?,
+            identity,
+            domain: None,
+        })
+    }
+
+    fn tonic(&self) -> tonic::transport::ClientTlsConfig {
+        use tonic::transport::{Certificate, ClientTlsConfig, Identity};
+        let mut tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&self.ca_pem));
+        if let Some((cert, key)) = &self.identity {
+            tls = tls.identity(Identity::from_pem(cert, key));
+        }
+        if let Some(domain) = &self.domain {
+            tls = tls.domain_name(domain.clone());
+        }
+        tls
+    }
 }
 
 impl Default for ClientConfig {
@@ -130,6 +202,7 @@ impl Default for ClientConfig {
             ejection: Duration::from_secs(1),
             max_ejection: Duration::from_secs(30),
             resolve_interval: Duration::from_secs(5),
+            tls: None,
         }
     }
 }
@@ -150,10 +223,15 @@ impl GraspClient {
     /// the background). A task started here probes ejected endpoints and re-resolves `dns://`
     /// names until the last clone is dropped; call it within a tokio runtime.
     pub async fn connect(config: &ClientConfig) -> Result<Self, ClientError> {
+        let tls = config.tls.is_some();
+        let channel = target::ChannelSettings {
+            connect_timeout: config.connect_timeout,
+            tls: config.tls.as_ref().map(ClientTls::tonic),
+        };
         let targets = config
             .endpoints
             .iter()
-            .map(|e| Target::parse(e))
+            .map(|e| Target::parse(e, tls))
             .collect::<Result<Vec<_>, _>>()?;
         let rounds = config.attempts.max(1);
         let mut backoff = config.initial_backoff;
@@ -162,13 +240,13 @@ impl GraspClient {
             if targets.is_empty() {
                 break;
             }
-            let (urls, errors) = target::resolve(&targets).await;
+            let (urls, errors) = target::resolve(&targets, tls).await;
             if let Some(e) = errors.last() {
                 last.clone_from(e);
             }
             let endpoints = urls
                 .iter()
-                .map(|u| target::endpoint(u, config.connect_timeout))
+                .map(|u| target::endpoint(u, &channel))
                 .collect::<Result<Vec<_>, _>>()?;
             let mut connecting = tokio::task::JoinSet::new();
             for (i, ep) in endpoints.iter().enumerate() {
@@ -206,7 +284,7 @@ impl GraspClient {
                         resolve_interval: config.resolve_interval,
                         probe_tick: (config.ejection / 4)
                             .clamp(Duration::from_millis(20), Duration::from_secs(1)),
-                        connect_timeout: config.connect_timeout,
+                        channel: channel.clone(),
                     },
                 );
                 return Ok(Self {

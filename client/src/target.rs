@@ -1,8 +1,8 @@
 //! Where the endpoints come from: the `--endpoint` forms, DNS resolution, the tonic channel of
 //! each endpoint, and the background task that probes ejected endpoints and re-resolves names.
 //!
-//! An endpoint is `http://host:port` (or `https://…`, passed to tonic as is), `host:port`
-//! (taken as `http://`), or `dns://name:port` (also `dns:///name:port`, the gRPC spelling):
+//! An endpoint is `http://host:port` (`https://host:port` with TLS), `host:port` (taken as
+//! `http://`, or `https://` when TLS is configured), or `dns://name:port` (also `dns:///name:port`, the gRPC spelling):
 //! every address `name` resolves to is an endpoint, resolved again every
 //! [`Maintenance::resolve_interval`] — a Kubernetes headless Service lists one address per
 //! ready pod. Without a port, a `dns://` name means port [`DEFAULT_PORT`].
@@ -11,7 +11,7 @@ use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 
 use tokio::task::JoinHandle;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Channel, ClientTlsConfig, Endpoint};
 use tonic_health::pb::{
     HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient,
 };
@@ -37,8 +37,9 @@ pub enum Target {
 }
 
 impl Target {
-    /// Parses an endpoint as given on the command line or in [`crate::ClientConfig`].
-    pub fn parse(text: &str) -> Result<Self, ClientError> {
+    /// Parses an endpoint as given on the command line or in [`crate::ClientConfig`]; `tls`
+    /// says whether the client speaks TLS (then the scheme is `https`).
+    pub fn parse(text: &str, tls: bool) -> Result<Self, ClientError> {
         let text = text.trim();
         let bad = |why: &str| ClientError::BadEndpoint {
             endpoint: text.to_owned(),
@@ -57,8 +58,21 @@ impl Target {
         let url = if text.contains("://") {
             text.to_owned()
         } else {
-            format!("http://{text}")
+            format!("{}://{text}", scheme(tls))
         };
+        match (url.starts_with("https://"), tls) {
+            (true, false) => {
+                return Err(bad(
+                    "https:// needs TLS settings: the CA that signed the server's certificate (--tls-ca)",
+                ));
+            }
+            (false, true) => {
+                return Err(bad(
+                    "TLS is configured: write https:// or leave the scheme out",
+                ));
+            }
+            _ => {}
+        }
         let endpoint = Endpoint::from_shared(url.clone()).map_err(|e| bad(&e.to_string()))?;
         if endpoint.uri().host().is_none_or(str::is_empty) {
             return Err(bad("no host"));
@@ -86,9 +100,14 @@ impl Target {
     }
 }
 
+/// The URL scheme of a client with or without TLS.
+fn scheme(tls: bool) -> &'static str {
+    if tls { "https" } else { "http" }
+}
+
 /// The endpoint URLs of `targets` now, in the order given (a name's addresses sorted), without
 /// repeats; a name that does not resolve adds nothing and its error is returned beside.
-pub async fn resolve(targets: &[Target]) -> (Vec<String>, Vec<String>) {
+pub async fn resolve(targets: &[Target], tls: bool) -> (Vec<String>, Vec<String>) {
     let (mut urls, mut errors) = (Vec::new(), Vec::new());
     for target in targets {
         match target {
@@ -96,7 +115,8 @@ pub async fn resolve(targets: &[Target]) -> (Vec<String>, Vec<String>) {
             Target::Dns { host, port } => {
                 match tokio::net::lookup_host((host.as_str(), *port)).await {
                     Ok(addrs) => {
-                        let mut found: Vec<String> = addrs.map(|a| format!("http://{a}")).collect();
+                        let mut found: Vec<String> =
+                            addrs.map(|a| format!("{}://{a}", scheme(tls))).collect();
                         found.sort();
                         if found.is_empty() {
                             errors.push(format!("dns://{host}:{port}: no addresses"));
@@ -113,20 +133,33 @@ pub async fn resolve(targets: &[Target]) -> (Vec<String>, Vec<String>) {
     (urls, errors)
 }
 
-/// A tonic endpoint for `url` with the client's settings: connect timeout, no Nagle, and
-/// HTTP/2 windows sized for multi-megabyte clouds (the protocol's default is 64 KiB).
-pub fn endpoint(url: &str, connect_timeout: Duration) -> Result<Endpoint, ClientError> {
-    Endpoint::from_shared(url.to_owned())
-        .map(|ep| {
-            ep.connect_timeout(connect_timeout)
-                .tcp_nodelay(true)
-                .initial_stream_window_size(Some(grasp_proto::H2_STREAM_WINDOW_BYTES))
-                .initial_connection_window_size(Some(grasp_proto::H2_CONNECTION_WINDOW_BYTES))
-        })
-        .map_err(|err| ClientError::BadEndpoint {
-            endpoint: url.to_owned(),
-            why: err.to_string(),
-        })
+/// How every channel of a client is made.
+#[derive(Debug, Clone)]
+pub struct ChannelSettings {
+    /// Limit on one connection attempt (TLS handshake included).
+    pub connect_timeout: Duration,
+    /// TLS to every endpoint, or none.
+    pub tls: Option<ClientTlsConfig>,
+}
+
+/// A tonic endpoint for `url` with the client's settings: connect timeout, no Nagle, TLS when
+/// configured, and HTTP/2 windows sized for multi-megabyte clouds (the protocol's default is
+/// 64 KiB).
+pub fn endpoint(url: &str, settings: &ChannelSettings) -> Result<Endpoint, ClientError> {
+    let bad = |err: tonic::transport::Error| ClientError::BadEndpoint {
+        endpoint: url.to_owned(),
+        why: crate::error_chain(&err),
+    };
+    let mut ep = Endpoint::from_shared(url.to_owned())
+        .map_err(bad)?
+        .connect_timeout(settings.connect_timeout)
+        .tcp_nodelay(true)
+        .initial_stream_window_size(Some(grasp_proto::H2_STREAM_WINDOW_BYTES))
+        .initial_connection_window_size(Some(grasp_proto::H2_CONNECTION_WINDOW_BYTES));
+    if let Some(tls) = &settings.tls {
+        ep = ep.tls_config(tls.clone()).map_err(bad)?;
+    }
+    Ok(ep)
 }
 
 /// Settings of the background task.
@@ -138,8 +171,8 @@ pub struct Maintenance {
     pub resolve_interval: Duration,
     /// How often ejected endpoints are checked for a due probe.
     pub probe_tick: Duration,
-    /// Limit on one probe (and on connecting a new endpoint).
-    pub connect_timeout: Duration,
+    /// How channels to new endpoints are made; its connect timeout also limits one probe.
+    pub channel: ChannelSettings,
 }
 
 /// Starts the task that probes ejected endpoints whose period is over (a health check of the
@@ -164,7 +197,12 @@ pub fn spawn_maintenance(pool: &Arc<Mutex<Pool<Channel>>>, settings: Maintenance
             let now = Instant::now();
             let due = lock(&strong).due_probes(now);
             for (id, channel) in due {
-                tokio::spawn(probe(pool.clone(), id, channel, settings.connect_timeout));
+                tokio::spawn(probe(
+                    pool.clone(),
+                    id,
+                    channel,
+                    settings.channel.connect_timeout,
+                ));
             }
             if has_names
                 && now >= next_resolve
@@ -196,7 +234,7 @@ async fn probe(pool: Weak<Mutex<Pool<Channel>>>, id: u64, channel: Channel, time
 /// join. When a name fails to resolve, nothing leaves (a DNS hiccup must not empty a working
 /// pool); the names that did resolve still add their new addresses.
 async fn refresh(pool: Weak<Mutex<Pool<Channel>>>, settings: Maintenance) {
-    let (mut urls, errors) = resolve(&settings.targets).await;
+    let (mut urls, errors) = resolve(&settings.targets, settings.channel.tls.is_some()).await;
     let Some(pool) = pool.upgrade() else {
         return;
     };
@@ -213,7 +251,7 @@ async fn refresh(pool: Weak<Mutex<Pool<Channel>>>, settings: Maintenance) {
     }
     pool.update(&urls, |url| {
         tracing::info!(endpoint = url, "new endpoint");
-        endpoint(url, settings.connect_timeout)
+        endpoint(url, &settings.channel)
             .ok()
             .map(|ep| ep.connect_lazy())
     });
@@ -224,7 +262,7 @@ mod tests {
     use super::*;
 
     fn check(text: &str, want: Option<Target>) {
-        match (Target::parse(text), want) {
+        match (Target::parse(text, false), want) {
             (Ok(got), Some(want)) => assert_eq!(got, want, "{text}"),
             (Err(_), None) => {}
             (got, want) => panic!("{text:?}: got {got:?}, wanted {want:?}"),
@@ -265,19 +303,31 @@ mod tests {
             "dns://grasp:port",
             "dns://grasp:99999",
             "http://",
+            "https://10.0.0.7:50051",
         ] {
             check(bad, None);
         }
     }
 
     #[tokio::test]
+    async fn with_tls_the_scheme_is_https() {
+        assert_eq!(
+            Target::parse("127.0.0.1:7000", true).expect("valid"),
+            url("https://127.0.0.1:7000")
+        );
+        assert!(Target::parse("http://127.0.0.1:7000", true).is_err());
+        let dns = [Target::parse("dns://127.0.0.1:7000", true).expect("valid")];
+        assert_eq!(resolve(&dns, true).await.0, ["https://127.0.0.1:7000"]);
+    }
+
+    #[tokio::test]
     async fn ip_literals_resolve_without_dns_and_repeats_go() {
         let targets = [
-            Target::parse("dns://127.0.0.1:7000").expect("valid"),
-            Target::parse("http://127.0.0.1:7000").expect("valid"),
-            Target::parse("127.0.0.1:7001").expect("valid"),
+            Target::parse("dns://127.0.0.1:7000", false).expect("valid"),
+            Target::parse("http://127.0.0.1:7000", false).expect("valid"),
+            Target::parse("127.0.0.1:7001", false).expect("valid"),
         ];
-        let (urls, errors) = resolve(&targets).await;
+        let (urls, errors) = resolve(&targets, false).await;
         assert!(errors.is_empty(), "{errors:?}");
         assert_eq!(urls, ["http://127.0.0.1:7000", "http://127.0.0.1:7001"]);
     }

@@ -41,6 +41,8 @@ server:
   maxConcurrentPlans: 0
   # -- Plans that may wait for a slot; beyond, calls are shed with RESOURCE_EXHAUSTED: GRASP_MAX_QUEUED_PLANS.
   maxQueuedPlans: 8
+  # -- Most bytes of planning-request bodies held at once by admitted calls; a call whose body would go over is shed with RESOURCE_EXHAUSTED. At least maxMessageBytes: GRASP_MAX_INFLIGHT_BYTES.
+  maxInflightBytes: 268435456
   # -- Longest plan when the client sets no deadline or a longer one, seconds: GRASP_MAX_PLAN_TIME_S.
   maxPlanTimeS: 10
   # -- After SIGTERM, seconds of health NOT_SERVING (new plans UNAVAILABLE) before the listener closes: GRASP_DRAIN_DELAY_S.
@@ -51,6 +53,11 @@ server:
   logFormat: json
   # -- Log filter, e.g. `info` or `warn,grasp_server=debug`: GRASP_LOG.
   log: info
+  tls:
+    # -- A kubernetes.io/tls Secret (`tls.crt`, `tls.key`, and `ca.crt` for mutual TLS) in the release's namespace; set, gRPC is served over TLS only (GRASP_TLS_CERT, GRASP_TLS_KEY) and the readiness probe moves to GET /ready on the admin port (the kubelet's gRPC probe speaks plaintext). "" = plain HTTP/2.
+    secretName: ""
+    # -- With secretName: require client certificates signed by the Secret's `ca.crt` (mutual TLS): GRASP_TLS_CLIENT_CA.
+    requireClientCert: false
   # -- Extra environment variables for the container (list of EnvVar).
   extraEnv: []
 

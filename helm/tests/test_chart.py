@@ -18,7 +18,9 @@ import re
 import selectors
 import shutil
 import subprocess
+import time
 import tomllib
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -58,7 +60,8 @@ FULL_VALUES = {
     "dashboard": {"enabled": True, "annotations": {"grafana_folder": "Robotics"}},
     "preStopSleepSeconds": 3,
     "podAnnotations": {"example.com/owner": "robotics"},
-    "server": {"extraEnv": [{"name": "RUST_BACKTRACE", "value": "1"}]},
+    "server": {"extraEnv": [{"name": "RUST_BACKTRACE", "value": "1"}],
+               "tls": {"secretName": "grasp-tls", "requireClientCert": True}},
 }
 
 
@@ -115,6 +118,7 @@ def test_lint_strict_is_clean(values):
         ({"server": {"drainDelayS": -1}}, "/server/drainDelayS"),
         ({"server": {"logFormat": "xml"}}, "/server/logFormat"),
         ({"server": {"grpcPort": 70000}}, "/server/grpcPort"),
+        ({"server": {"tls": {"secretName": 7}}}, "/server/tls/secretName"),
         ({"server": {"listen": "0.0.0.0:1"}}, "listen"),
         ({"grippers": {"bad name": "name = 'x'"}}, "'bad name' does not match pattern"),
         ({"grippers": {"empty": ""}}, "/grippers/empty"),
@@ -139,6 +143,8 @@ def test_values_schema_refuses_bad_values(bad, where):
         ({"autoscaling": {"enabled": True, "minReplicas": 5, "maxReplicas": 2}}, "exceeds"),
         ({"autoscaling": {"enabled": True, "targetCPUUtilizationPercentage": None}}, "needs"),
         ({"podDisruptionBudget": {"minAvailable": 1}}, "exactly one"),
+        ({"server": {"maxInflightBytes": 2048}}, "must be at least server.maxMessageBytes"),
+        ({"server": {"tls": {"secretName": "", "requireClientCert": True}}}, "needs server.tls.secretName"),
     ],
 )
 def test_contradictory_values_fail_rendering(values, needle):
@@ -302,11 +308,28 @@ def test_notes_warn_about_risky_values_only():
     assert "wide_pad.toml" in notes(EXAMPLE_GRIPPERS)
 
 
+def test_tls_mounts_the_secret_and_probes_readiness_over_http():
+    docs = render({"server": {"tls": {"secretName": "grasp-tls", "requireClientCert": True}}})
+    c = container(docs)
+    e = env(docs)
+    assert (e["GRASP_TLS_CERT"], e["GRASP_TLS_KEY"], e["GRASP_TLS_CLIENT_CA"]) == (
+        "/etc/grasp/tls/tls.crt", "/etc/grasp/tls/tls.key", "/etc/grasp/tls/ca.crt")
+    (mount,) = c["volumeMounts"]
+    (volume,) = one(docs, "Deployment")["spec"]["template"]["spec"]["volumes"]
+    assert mount == {"name": "tls", "mountPath": "/etc/grasp/tls", "readOnly": True}
+    assert volume == {"name": "tls", "secret": {"secretName": "grasp-tls"}}
+    assert c["readinessProbe"]["httpGet"] == {"path": "/ready", "port": "admin"}
+    assert "grpc" not in c["readinessProbe"]
+    plain = env(render({"server": {"tls": {"secretName": "grasp-tls", "requireClientCert": False}}}))
+    assert "GRASP_TLS_CLIENT_CA" not in plain and "GRASP_TLS_CERT" in plain
+    assert not any(k.startswith("GRASP_TLS_") for k in env(render()))
+
+
 # --- Grippers ---------------------------------------------------------------------------
 
 
 def test_grippers_become_files_in_the_directory_the_server_reads():
-    docs = render(FULL_VALUES)
+    docs = render(EXAMPLE_GRIPPERS)
     cm = one(docs, "ConfigMap", f"{FULLNAME}-grippers")
     assert sorted(cm["data"]) == ["wide_pad.toml"]
     assert cm["data"]["wide_pad.toml"].strip() == EXAMPLE_GRIPPERS["grippers"]["wide_pad"].strip()
@@ -783,3 +806,56 @@ def test_readme_documents_every_value():
     assert not undocumented, f"values missing from the README table: {sorted(undocumented)}"
     paths = leaves | {p.rsplit(".", i)[0] for p in leaves for i in range(1, p.count(".") + 1)}
     assert documented <= paths, f"README documents values that do not exist: {documented - paths}"
+
+
+PROMETHEUS = shutil.which("prometheus")
+
+
+@pytest.mark.skipif(PROMETHEUS is None or not os.environ.get("GRASP_SERVER_BIN"),
+                    reason="needs prometheus on PATH (Debian's prometheus package) and GRASP_SERVER_BIN")
+def test_a_real_prometheus_scrapes_the_server(tmp_path):
+    """Prometheus itself, scraping a live server's /metrics the way the ServiceMonitor has it
+    scraped: the target is up and the server's series are stored, with no scrape errors."""
+    import socket
+
+    d = tmp_path / "grippers"
+    d.mkdir()
+    proc, admin = start_server(os.environ["GRASP_SERVER_BIN"], d)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        web = f"127.0.0.1:{s.getsockname()[1]}"
+    (tmp_path / "prometheus.yml").write_text(
+        "global:\n  scrape_interval: 1s\n  scrape_timeout: 1s\n"
+        f"scrape_configs:\n  - job_name: grasp\n    static_configs:\n      - targets: ['{admin}']\n")
+    prom = subprocess.Popen(
+        [PROMETHEUS, f"--config.file={tmp_path / 'prometheus.yml'}",
+         f"--storage.tsdb.path={tmp_path / 'data'}", f"--web.listen-address={web}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+    def query(q: str) -> list:
+        url = f"http://{web}/api/v1/query?" + urllib.parse.urlencode({"query": q})
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return json.load(r)["data"]["result"]
+
+    try:
+        deadline = time.monotonic() + 60
+        up, shed, health = [], [], []
+        while time.monotonic() < deadline and not (up and shed and health):
+            time.sleep(0.5)
+            try:
+                up = [r for r in query('up{job="grasp"}') if r["value"][1] == "1"]
+                shed = query('grasp_plans_shed_total{job="grasp"}')
+                health = query('grpc_server_handled_total{grpc_service="grpc.health.v1.Health"}')
+            except OSError:
+                continue
+        assert up, "Prometheus never saw the target up"
+        assert {r["metric"]["reason"] for r in shed} >= {"overloaded", "draining"}
+        assert health, "the per-RPC series of the health check were not stored"
+        with urllib.request.urlopen(f"http://{web}/api/v1/targets", timeout=5) as r:
+            (target,) = json.load(r)["data"]["activeTargets"]
+        assert target["lastError"] == "", target["lastError"]
+    finally:
+        prom.terminate()
+        proc.terminate()
+        prom.communicate(timeout=30)
+        proc.communicate(timeout=60)

@@ -29,6 +29,11 @@ pub struct Config {
     /// Largest request message accepted, bytes (a 1M-point cloud with normals is 24 MB).
     #[arg(long, env = "GRASP_MAX_MESSAGE_BYTES", default_value_t = 64 * 1024 * 1024)]
     pub max_message_bytes: usize,
+    /// Most bytes of planning-request bodies held at once by admitted calls, in all; a call
+    /// whose body would go over is shed with `RESOURCE_EXHAUSTED`. At least
+    /// `--max-message-bytes`.
+    #[arg(long, env = "GRASP_MAX_INFLIGHT_BYTES", default_value_t = 256 * 1024 * 1024)]
+    pub max_inflight_bytes: usize,
     /// Most points accepted in one cloud.
     #[arg(long, env = "GRASP_MAX_POINTS", default_value_t = 2_000_000)]
     pub max_points: usize,
@@ -51,6 +56,17 @@ pub struct Config {
     /// After the drain delay, how long in-flight calls may take to finish, seconds.
     #[arg(long, env = "GRASP_SHUTDOWN_GRACE_S", default_value_t = 10.0)]
     pub shutdown_grace_s: f64,
+    /// PEM certificate chain the gRPC port presents; with `--tls-key`, gRPC is served over
+    /// TLS only (the admin port stays plain HTTP).
+    #[arg(long, env = "GRASP_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+    /// PEM private key of `--tls-cert`.
+    #[arg(long, env = "GRASP_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+    /// PEM CA certificates: clients must present a certificate one of them signed (mutual
+    /// TLS); needs `--tls-cert`.
+    #[arg(long, env = "GRASP_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
     /// Log format.
     #[arg(long, env = "GRASP_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     pub log_format: LogFormat,
@@ -78,11 +94,15 @@ impl Default for Config {
             listen: SocketAddr::from(([0, 0, 0, 0], 50051)),
             metrics_listen: SocketAddr::from(([0, 0, 0, 0], 9090)),
             max_message_bytes: 64 * 1024 * 1024,
+            max_inflight_bytes: 256 * 1024 * 1024,
             max_points: 2_000_000,
             max_concurrent_plans: 0,
             max_queued_plans: 8,
             max_plan_time_s: 10.0,
             grippers_dir: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
             drain_delay_s: 0.0,
             shutdown_grace_s: 10.0,
             log_format: LogFormat::Text,
@@ -100,6 +120,15 @@ impl Config {
                 "max-message-bytes",
                 self.max_message_bytes.to_string(),
                 "must be at least 1024",
+            );
+        }
+        if self.max_inflight_bytes < self.max_message_bytes
+            || self.max_inflight_bytes > tokio::sync::Semaphore::MAX_PERMITS
+        {
+            return err(
+                "max-inflight-bytes",
+                self.max_inflight_bytes.to_string(),
+                "must be at least --max-message-bytes (and at most 2^61 - 1)",
             );
         }
         if self.max_points == 0 {
@@ -128,6 +157,22 @@ impl Config {
         if self.max_plan_time_s == 0.0 {
             return err("max-plan-time-s", "0".into(), "must be positive");
         }
+        match (&self.tls_cert, &self.tls_key) {
+            (Some(_), None) => {
+                return err("tls-key", "(none)".into(), "is needed with --tls-cert");
+            }
+            (None, Some(_)) => {
+                return err("tls-cert", "(none)".into(), "is needed with --tls-key");
+            }
+            _ => {}
+        }
+        if let (Some(ca), None) = (&self.tls_client_ca, &self.tls_cert) {
+            return err(
+                "tls-client-ca",
+                ca.display().to_string(),
+                "needs --tls-cert and --tls-key: mutual TLS is TLS with client certificates",
+            );
+        }
         if self
             .log
             .parse::<tracing_subscriber::filter::Targets>()
@@ -150,6 +195,26 @@ impl Config {
         } else {
             std::thread::available_parallelism().map_or(1, std::num::NonZero::get)
         }
+    }
+
+    /// The gRPC port's TLS settings, read from the PEM files; `None` without `--tls-cert`.
+    pub fn tls(&self) -> anyhow::Result<Option<tonic::transport::ServerTlsConfig>> {
+        use anyhow::Context;
+        use tonic::transport::{Certificate, Identity, ServerTlsConfig};
+        let read = |flag: &str, path: &PathBuf| {
+            std::fs::read(path).with_context(|| format!("reading --{flag} {}", path.display()))
+        };
+        let (Some(cert), Some(key)) = (&self.tls_cert, &self.tls_key) else {
+            return Ok(None);
+        };
+        let mut tls = ServerTlsConfig::new().identity(Identity::from_pem(
+            read("tls-cert", cert)?,
+            read("tls-key", key)?,
+        ));
+        if let Some(ca) = &self.tls_client_ca {
+            tls = tls.client_ca_root(Certificate::from_pem(read("tls-client-ca", ca)?));
+        }
+        Ok(Some(tls))
     }
 
     /// Cap on one plan's time budget (`--max-plan-time-s`).
@@ -187,6 +252,15 @@ mod tests {
     fn bad_values_are_rejected_before_binding() {
         check(&["--max-message-bytes", "10"], Some("max-message-bytes"));
         check(&["--max-points", "0"], Some("max-points"));
+        check(
+            &[
+                "--max-message-bytes",
+                "2000000",
+                "--max-inflight-bytes",
+                "1000000",
+            ],
+            Some("max-inflight-bytes"),
+        );
         check(&["--max-plan-time-s", "0"], Some("max-plan-time-s"));
         check(&["--shutdown-grace-s", "NaN"], Some("shutdown-grace-s"));
         check(
@@ -199,6 +273,20 @@ mod tests {
             Some("metrics-listen"),
         );
         check(&["--log", "info,=="], Some("log"));
+        check(&["--tls-cert", "c.pem"], Some("tls-key"));
+        check(&["--tls-key", "k.pem"], Some("tls-cert"));
+        check(&["--tls-client-ca", "ca.pem"], Some("tls-client-ca"));
+        check(
+            &[
+                "--tls-cert",
+                "c.pem",
+                "--tls-key",
+                "k.pem",
+                "--tls-client-ca",
+                "ca.pem",
+            ],
+            None,
+        );
         assert!(Config::try_parse_from(["grasp-server", "--listen", "nowhere"]).is_err());
     }
 }

@@ -30,6 +30,14 @@ pub enum ServiceError {
         /// Queue places.
         queued: usize,
     },
+    /// The bodies of the calls being received would take more than `--max-inflight-bytes`.
+    #[error(
+        "server busy: request bodies in flight would exceed this server's limit of {limit} bytes (--max-inflight-bytes); retry with backoff or use another replica"
+    )]
+    RequestBytes {
+        /// The limit.
+        limit: usize,
+    },
     /// The call was stopped while its cloud was prepared: the client went away, or its
     /// deadline passed.
     #[error("{}", match .0 {
@@ -61,7 +69,9 @@ impl From<ServiceError> for Status {
                 Code::DeadlineExceeded
             }
             ServiceError::Stopped(grasp_planner::Stopped::Cancelled) => Code::Cancelled,
-            ServiceError::Overloaded { .. } => Code::ResourceExhausted,
+            ServiceError::Overloaded { .. } | ServiceError::RequestBytes { .. } => {
+                Code::ResourceExhausted
+            }
             ServiceError::Draining => Code::Unavailable,
             ServiceError::Internal(_) => Code::Internal,
         };

@@ -8,6 +8,7 @@
 //! shutdown. The planner must never learn of any of this.
 
 pub mod admin;
+pub mod admission;
 pub mod catalogue;
 pub mod config;
 pub mod error;
@@ -46,6 +47,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.validate()?;
+    let tls = config.tls()?;
     let catalogue = catalogue::Catalogue::load(config.grippers_dir.as_deref())?;
     let grpc_listener = TcpListener::bind(config.listen)
         .await
@@ -57,7 +59,7 @@ pub async fn run(
         grpc: grpc_listener.local_addr()?,
         admin: admin_listener.local_addr()?,
     };
-    tracing::info!(grpc = %bound.grpc, admin = %bound.admin, grippers = %catalogue.names(), plan_slots = config.plan_slots(), config = ?config, "grasp-server listening");
+    tracing::info!(grpc = %bound.grpc, admin = %bound.admin, grippers = %catalogue.names(), plan_slots = config.plan_slots(), tls = config.tls_cert.is_some(), mutual_tls = config.tls_client_ca.is_some(), config = ?config, "grasp-server listening");
 
     let shared = Arc::new(Shared::new(&config, catalogue));
     let (health, health_service) = tonic_health::server::health_reporter();
@@ -110,7 +112,13 @@ pub async fn run(
     tokio::spawn(drain);
     // HTTP/2 flow-control windows sized for multi-megabyte clouds: with the protocol's 64 KiB
     // default, a 5 MB request waits on a window update every 64 KiB.
-    let serve = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder
+            .tls_config(tls)
+            .context("--tls-cert/--tls-key/--tls-client-ca: not a usable certificate and key")?;
+    }
+    let serve = builder
         .initial_stream_window_size(Some(grasp_proto::H2_STREAM_WINDOW_BYTES))
         .initial_connection_window_size(Some(grasp_proto::H2_CONNECTION_WINDOW_BYTES))
         .layer(metrics::MetricsLayer::new(
@@ -118,6 +126,7 @@ pub async fn run(
             closing_rx,
             config.max_message_bytes,
         ))
+        .layer(admission::AdmissionLayer::new(shared.clone()))
         .add_service(health_service)
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)

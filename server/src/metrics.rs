@@ -61,6 +61,8 @@ pub struct Metrics {
     pub plans_in_flight: Gauge,
     /// Plans admitted and waiting for a slot.
     pub plans_queued: Gauge,
+    /// Bytes of planning-request bodies held by admitted calls.
+    pub request_bytes_in_flight: Gauge,
     /// Plans refused by load shedding.
     pub plans_shed: Family<ShedLabels, Counter>,
 }
@@ -131,6 +133,12 @@ impl Metrics {
             "Plans admitted and waiting for a plan slot",
             plans_queued.clone(),
         );
+        let request_bytes_in_flight = Gauge::default();
+        registry.register(
+            "grasp_request_bytes_in_flight",
+            "Bytes of planning-request bodies held by admitted calls (bounded by --max-inflight-bytes)",
+            request_bytes_in_flight.clone(),
+        );
         let plans_shed = Family::<ShedLabels, Counter>::default();
         registry.register(
             "grasp_plans_shed",
@@ -155,6 +163,7 @@ impl Metrics {
             grasps_returned,
             plans_in_flight,
             plans_queued,
+            request_bytes_in_flight,
             plans_shed,
         }
     }
@@ -199,8 +208,9 @@ impl Metrics {
     }
 }
 
-/// Why a plan may be shed: every slot and queue place taken, or the server draining.
-pub const SHED_REASONS: &[&str] = &["overloaded", "draining"];
+/// Why a plan may be shed: every slot and queue place taken, the server draining, or the
+/// bodies in flight over `--max-inflight-bytes`.
+pub const SHED_REASONS: &[&str] = &["overloaded", "draining", "request_bytes"];
 
 /// Rewrites an `OpenMetrics` exposition as classic Prometheus text: a counter family `x`
 /// (whose samples are `x_total`) is announced as `x_total`; `# UNIT` and `# EOF` lines go.

@@ -1,7 +1,7 @@
 //! The `grasp.v1.GraspPlanner` handlers: convert, call the planner, convert back.
 
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use grasp_planner::{Cancel, CloudError, Gripper, ObjectSurface, PlanRequest};
@@ -10,6 +10,7 @@ use grasp_proto::{convert, plan};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::{Request, Response, Status};
 
+use crate::admission::Admitted;
 use crate::catalogue::{Catalogue, DEFAULT_GRIPPER};
 use crate::config::Config;
 use crate::error::ServiceError;
@@ -41,7 +42,7 @@ pub struct Job {
 /// The permits of a running plan; keeps the in-flight gauge.
 #[derive(Debug)]
 struct PlanSlot {
-    _admission: OwnedSemaphorePermit,
+    _admitted: Admitted,
     _slot: OwnedSemaphorePermit,
     metrics: Arc<Metrics>,
 }
@@ -95,8 +96,12 @@ pub struct Shared {
     pub plan_slots: Arc<Semaphore>,
     /// One permit per plan that may run or wait; none left means shed.
     pub admission: Arc<Semaphore>,
-    slots: usize,
-    queued: usize,
+    /// One permit per byte of planning-request body that admitted calls may hold.
+    pub request_bytes: Arc<Semaphore>,
+    /// `--max-inflight-bytes`.
+    pub max_inflight_bytes: usize,
+    pub(crate) slots: usize,
+    pub(crate) queued: usize,
 }
 
 impl Shared {
@@ -112,6 +117,8 @@ impl Shared {
             max_plan_time: config.max_plan_time(),
             plan_slots: Arc::new(Semaphore::new(slots)),
             admission: Arc::new(Semaphore::new(slots + config.max_queued_plans)),
+            request_bytes: Arc::new(Semaphore::new(config.max_inflight_bytes)),
+            max_inflight_bytes: config.max_inflight_bytes,
             slots,
             queued: config.max_queued_plans,
         }
@@ -147,8 +154,8 @@ impl Shared {
         }
     }
 
-    /// Checks a planning request's cheap fields, then takes a plan slot: refused at once
-    /// while draining or when every slot and queue place is taken (no unbounded queue).
+    /// Checks a planning request's cheap fields, then waits for a plan slot, holding the
+    /// place [`crate::admission`] gave the call on its headers.
     pub async fn admit(
         &self,
         request: Request<v1::PlanGraspsRequest>,
@@ -159,23 +166,21 @@ impl Shared {
             .get::<Arrival>()
             .map_or_else(Instant::now, |a| a.0);
         let timeout = request_timeout(request.metadata().as_ref());
+        let admitted = request
+            .extensions()
+            .get::<Admitted>()
+            .cloned()
+            .ok_or_else(|| {
+                ServiceError::Internal(
+                    "a planning call reached its handler without admission".into(),
+                )
+            })?;
         let request = request.into_inner();
         let gripper = self.resolve_gripper("gripper", request.gripper.as_ref())?;
         let plan = plan::plan_request(&request)?;
         // Every value rule, before a slot is taken or the cloud decoded (the budget is
         // tightened to the deadline later, after the request's own was checked).
         plan.validate()?;
-        if self.draining.load(Ordering::Acquire) {
-            self.metrics.shed("draining");
-            return Err(ServiceError::Draining);
-        }
-        let Ok(admission) = self.admission.clone().try_acquire_owned() else {
-            self.metrics.shed("overloaded");
-            return Err(ServiceError::Overloaded {
-                slots: self.slots,
-                queued: self.queued,
-            });
-        };
         // Waiting is bounded by the queue length above and by the client's deadline (tonic
         // drops this future when it fires).
         let waiting = Queued::new(&self.metrics);
@@ -195,7 +200,7 @@ impl Shared {
             stop_at,
             cancel: Arc::new(Cancel::with_deadline(stop_at)),
             _slot: PlanSlot {
-                _admission: admission,
+                _admitted: admitted,
                 _slot: slot,
                 metrics: self.metrics.clone(),
             },

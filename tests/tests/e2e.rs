@@ -18,7 +18,7 @@ use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use common::{Server, bin_dir, pin_cloud, plan_request};
+use common::{Server, bin_dir, endless_plan, pin_cloud, plan_request};
 use grasp_client::{ClientConfig, GraspClient, cloud_file};
 use grasp_planner::{ObjectSurface, PlanRequest, PointCloud};
 use grasp_proto::{convert, v1};
@@ -869,24 +869,12 @@ fn wait_for_metric(
     }
 }
 
-/// A plan that runs until it is stopped: many more grasps and runs than exist.
-fn endless_plan() -> v1::PlanGraspsRequest {
-    plan_request(&pin_cloud(), 1000, 1_000_000, 1)
-}
-
 /// Regression: a cancelled unary `PlanGrasps` kept planning to the 10 s cap, holding its slot
 /// (cancellation was checked only when a grasp was accepted); the abandoned call was not
 /// counted in the metrics either.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_cancelled_unary_plan_frees_its_slot_and_is_counted() {
-    let server = Server::start(&[
-        "--max-concurrent-plans",
-        "1",
-        "--max-queued-plans",
-        "0",
-        "--max-plan-time-s",
-        "30",
-    ]);
+    let server = Server::one_slot();
     let client = server.client().await.with_deadline(Duration::from_secs(30));
     let call = tokio::spawn({
         let client = client.clone();

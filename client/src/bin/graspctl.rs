@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use grasp_client::{ClientConfig, GraspClient, cloud_file, gripper_arg};
+use grasp_client::{ClientConfig, ClientTls, GraspClient, cloud_file, gripper_arg};
 use grasp_proto::v1;
 use serde_json::json;
 
@@ -23,14 +23,15 @@ use serde_json::json;
 struct Cli {
     /// Server endpoint(s), comma-separated; calls are balanced over all of them (fewest in
     /// flight first; a failed one is skipped for a while; plans are retried on another within
-    /// the deadline). Each is a URL (`http://host:port`; `host:port` means `http://`) or
+    /// the deadline). Each is a URL (`http://host:port`, `https://` with `--tls-ca`;
+    /// `host:port` takes the scheme from `--tls-ca`) or
     /// `dns://name:port`: every address the name resolves to (a Kubernetes headless
     /// Service), resolved again every few seconds.
     #[arg(
         long = "endpoint",
         env = "GRASP_ENDPOINT",
         value_delimiter = ',',
-        default_value = "http://127.0.0.1:50051",
+        default_value = "127.0.0.1:50051",
         global = true
     )]
     endpoints: Vec<String>,
@@ -40,6 +41,20 @@ struct Cli {
     /// Print JSON instead of a table.
     #[arg(long, global = true)]
     json: bool,
+    /// Speak TLS, trusting the server certificates these PEM CA certificates signed
+    /// (endpoints are then `https://`).
+    #[arg(long, env = "GRASP_TLS_CA", global = true)]
+    tls_ca: Option<PathBuf>,
+    /// This client's PEM certificate, for a server that requires one (mutual TLS); with
+    /// `--tls-key` and `--tls-ca`.
+    #[arg(long, env = "GRASP_TLS_CERT", global = true, requires_all = ["tls_key", "tls_ca"])]
+    tls_cert: Option<PathBuf>,
+    /// The private key of `--tls-cert`.
+    #[arg(long, env = "GRASP_TLS_KEY", global = true, requires_all = ["tls_cert", "tls_ca"])]
+    tls_key: Option<PathBuf>,
+    /// The name the server's certificate must carry, when it is not the endpoint's host.
+    #[arg(long, env = "GRASP_TLS_DOMAIN", global = true, requires = "tls_ca")]
+    tls_domain: Option<String>,
     #[command(subcommand)]
     command: Command,
 }
@@ -136,9 +151,19 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     {
         return validate_file(gripper, cli.json);
     }
+    let tls = match &cli.tls_ca {
+        Some(ca) => {
+            let mut tls =
+                ClientTls::from_files(ca, cli.tls_cert.as_deref(), cli.tls_key.as_deref())?;
+            tls.domain.clone_from(&cli.tls_domain);
+            Some(tls)
+        }
+        None => None,
+    };
     let config = ClientConfig {
         endpoints: cli.endpoints.clone(),
         deadline: Duration::from_secs_f64(cli.deadline_s),
+        tls,
         ..ClientConfig::default()
     };
     let client = GraspClient::connect(&config).await?;

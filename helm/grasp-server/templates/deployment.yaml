@@ -2,6 +2,12 @@
 {{- if eq ($s.grpcPort | int) ($s.adminPort | int) }}
 {{- fail (printf "server.grpcPort and server.adminPort must differ (both %v)" $s.grpcPort) }}
 {{- end }}
+{{- if lt ($s.maxInflightBytes | int64) ($s.maxMessageBytes | int64) }}
+{{- fail (printf "server.maxInflightBytes (%v) must be at least server.maxMessageBytes (%v)" $s.maxInflightBytes $s.maxMessageBytes) }}
+{{- end }}
+{{- if and $s.tls.requireClientCert (not $s.tls.secretName) }}
+{{- fail "server.tls.requireClientCert needs server.tls.secretName: mutual TLS is TLS with client certificates" }}
+{{- end }}
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -67,6 +73,8 @@ spec:
               value: {{ $s.maxConcurrentPlans | int64 | quote }}
             - name: GRASP_MAX_QUEUED_PLANS
               value: {{ $s.maxQueuedPlans | int64 | quote }}
+            - name: GRASP_MAX_INFLIGHT_BYTES
+              value: {{ $s.maxInflightBytes | int64 | quote }}
             - name: GRASP_MAX_PLAN_TIME_S
               value: {{ $s.maxPlanTimeS | toString | quote }}
             - name: GRASP_DRAIN_DELAY_S
@@ -81,6 +89,16 @@ spec:
             - name: GRASP_GRIPPERS_DIR
               value: {{ include "grasp-server.grippersDir" . | quote }}
             {{- end }}
+            {{- if $s.tls.secretName }}
+            - name: GRASP_TLS_CERT
+              value: {{ printf "%s/tls.crt" (include "grasp-server.tlsDir" .) | quote }}
+            - name: GRASP_TLS_KEY
+              value: {{ printf "%s/tls.key" (include "grasp-server.tlsDir" .) | quote }}
+            {{- if $s.tls.requireClientCert }}
+            - name: GRASP_TLS_CLIENT_CA
+              value: {{ printf "%s/ca.crt" (include "grasp-server.tlsDir" .) | quote }}
+            {{- end }}
+            {{- end }}
             {{- with $s.extraEnv }}
             {{- toYaml . | nindent 12 }}
             {{- end }}
@@ -93,9 +111,16 @@ spec:
               protocol: TCP
           {{- if .Values.probes.readiness.enabled }}
           readinessProbe:
+            {{- if $s.tls.secretName }}
+            # The kubelet's gRPC probe speaks plaintext only; /ready turns 503 on drain too.
+            httpGet:
+              path: /ready
+              port: admin
+            {{- else }}
             grpc:
               port: {{ $s.grpcPort }}
               service: grasp.v1.GraspPlanner
+            {{- end }}
             periodSeconds: {{ .Values.probes.readiness.periodSeconds }}
             timeoutSeconds: {{ .Values.probes.readiness.timeoutSeconds }}
             failureThreshold: {{ .Values.probes.readiness.failureThreshold }}
@@ -117,17 +142,31 @@ spec:
           {{- end }}
           resources:
             {{- toYaml .Values.resources | nindent 12 }}
-          {{- if .Values.grippers }}
+          {{- if or .Values.grippers $s.tls.secretName }}
           volumeMounts:
+            {{- if .Values.grippers }}
             - name: grippers
               mountPath: {{ include "grasp-server.grippersDir" . }}
               readOnly: true
+            {{- end }}
+            {{- if $s.tls.secretName }}
+            - name: tls
+              mountPath: {{ include "grasp-server.tlsDir" . }}
+              readOnly: true
+            {{- end }}
           {{- end }}
-      {{- if .Values.grippers }}
+      {{- if or .Values.grippers $s.tls.secretName }}
       volumes:
+        {{- if .Values.grippers }}
         - name: grippers
           configMap:
             name: {{ include "grasp-server.fullname" . }}-grippers
+        {{- end }}
+        {{- if $s.tls.secretName }}
+        - name: tls
+          secret:
+            secretName: {{ $s.tls.secretName }}
+        {{- end }}
       {{- end }}
       {{- if or .Values.spreadAcrossNodes .Values.topologySpreadConstraints }}
       topologySpreadConstraints:

@@ -99,6 +99,19 @@ impl Server {
         }
     }
 
+    /// A server with one plan slot, no queue and a 30 s plan cap: a single endless plan holds
+    /// it.
+    pub fn one_slot() -> Self {
+        Self::start(&[
+            "--max-concurrent-plans",
+            "1",
+            "--max-queued-plans",
+            "0",
+            "--max-plan-time-s",
+            "30",
+        ])
+    }
+
     /// `http://` and the gRPC address.
     pub fn endpoint(&self) -> String {
         format!("http://{}", self.grpc)
@@ -111,6 +124,11 @@ impl Server {
             ..ClientConfig::default()
         };
         GraspClient::connect(&config).await.expect("connecting")
+    }
+
+    /// The server's process id.
+    pub fn pid(&self) -> u32 {
+        self.child.id()
     }
 
     /// Sends SIGTERM: the server drains and exits.
@@ -156,6 +174,11 @@ pub fn pin_cloud() -> PointCloud {
         nalgebra::UnitQuaternion::identity(),
     );
     grasp_planner::synthetic::transformed(&pin, &down)
+}
+
+/// A plan that runs until it is stopped: many more grasps and runs than exist.
+pub fn endless_plan() -> v1::PlanGraspsRequest {
+    plan_request(&pin_cloud(), 1000, 1_000_000, 1)
 }
 
 /// A plan of `cloud` with the default gripper.
