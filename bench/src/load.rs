@@ -1,6 +1,9 @@
 //! `grasp-bench load`: the server under load, as a separate process (`grasp-bench replica`)
 //! so that its memory is its own.
 //!
+//! 0. **Hostile specs**: the gripper specs that once crashed or bloated the server (a mesh
+//!    spacing of 1e-300 m in a 296-byte request, 2000 fingers in 106 KB), each sent
+//!    `--hostile-calls` times: the status and how fast it comes.
 //! 1. **Short deadline**: heavy-scene plans one after another with a `--deadline-ms` deadline;
 //!    the share answered OK in time with grasps.
 //! 2. **Clients against few slots**: for each `--clients` count, a fresh server with
@@ -11,8 +14,9 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use grasp_client::{ClientConfig, ClientError, GraspClient};
-use grasp_proto::v1;
+use grasp_proto::{convert, v1};
 use serde::Serialize;
 
 use crate::replicas::{Fleet, ReplicaArgs};
@@ -29,6 +33,9 @@ pub struct Args {
     /// The short deadline of phase 1, milliseconds.
     #[arg(long, default_value_t = 50)]
     deadline_ms: u64,
+    /// Calls of each hostile spec in phase 0.
+    #[arg(long, default_value_t = 20)]
+    hostile_calls: usize,
     /// Calls of phase 1.
     #[arg(long, default_value_t = 60)]
     deadline_calls: usize,
@@ -53,13 +60,30 @@ pub struct Args {
 }
 
 #[derive(Debug, Serialize)]
+struct HostileRow {
+    what: &'static str,
+    request_bytes: usize,
+    calls: usize,
+    codes: Vec<String>,
+    latency_p50_ms: f64,
+    latency_max_ms: f64,
+    rss_after_mb: f64,
+}
+
+#[derive(Debug, Serialize)]
 struct DeadlineRow {
     deadline_ms: u64,
     calls: usize,
-    ok_with_grasps: usize,
+    /// Answered OK (in time: the client enforces the deadline), with or without grasps.
+    ok: usize,
     ok_share: f64,
+    /// Of those, the answers holding at least one grasp.
+    ok_with_grasps: usize,
     latency_p50_ms: f64,
     latency_max_ms: f64,
+    /// Of the calls answered: the server's decode + KD-tree time, and the planner's.
+    server_prepare_p50_ms: f64,
+    server_plan_p50_ms: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -82,6 +106,7 @@ struct LoadRow {
 
 #[derive(Debug, Serialize)]
 struct Report {
+    hostile: Vec<HostileRow>,
     request_mb: f64,
     deadline: DeadlineRow,
     load: Vec<LoadRow>,
@@ -123,6 +148,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .build()?;
 
     let fleet = Fleet::start(1, &ReplicaArgs::default())?;
+    let hostile = runtime.block_on(hostile_specs(&fleet.urls, fleet.children[0].id(), args))?;
     let deadline = runtime.block_on(short_deadline(&fleet.urls, &requests, args))?;
     drop(fleet);
 
@@ -138,6 +164,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         load.push(runtime.block_on(many_clients(&fleet.urls, pid, &requests, clients, args))?);
     }
     let report = Report {
+        hostile,
         request_mb,
         deadline,
         load,
@@ -147,19 +174,34 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&report)?);
         return Ok(());
     }
+    for h in &report.hostile {
+        println!(
+            "hostile {} ({} B request): {} calls, {:?}, p50 {:.2} ms, max {:.2} ms, server RSS after {:.0} MB",
+            h.what,
+            h.request_bytes,
+            h.calls,
+            h.codes,
+            h.latency_p50_ms,
+            h.latency_max_ms,
+            h.rss_after_mb
+        );
+    }
     let d = &report.deadline;
     println!(
         "heavy scenes, {:.1} MB requests, {} threads",
         report.request_mb, report.threads
     );
     println!(
-        "deadline {} ms: {}/{} OK with grasps ({:.1} %), latency p50 {:.1} ms, max {:.1} ms",
+        "deadline {} ms: {}/{} OK in time ({:.1} %), {} of them with grasps; latency p50 {:.1} ms, max {:.1} ms; answered: server prepare p50 {:.1} ms, plan p50 {:.1} ms",
         d.deadline_ms,
-        d.ok_with_grasps,
+        d.ok,
         d.calls,
         100.0 * d.ok_share,
+        d.ok_with_grasps,
         d.latency_p50_ms,
-        d.latency_max_ms
+        d.latency_max_ms,
+        d.server_prepare_p50_ms,
+        d.server_plan_p50_ms
     );
     println!(
         "{:>7} {:>5} {:>6} {:>6} {:>9} {:>6} {:>8} {:>8} {:>6} {:>9} {:>8} {:>8} {:>8}",
@@ -209,6 +251,82 @@ async fn connect(urls: &[String], deadline: Duration) -> anyhow::Result<GraspCli
     .await?)
 }
 
+/// The hostile gripper specs of phase 0, on a small pin.
+fn hostile_requests() -> anyhow::Result<Vec<(&'static str, v1::PlanGraspsRequest)>> {
+    let base = grasp_planner::catalogue::builtin("default")
+        .context("the default gripper")?
+        .spec()
+        .clone();
+    let mut tiny_spacing = base.clone();
+    tiny_spacing.fingers[1].surface = grasp_planner::gripper::SurfaceSpec {
+        mesh: Some(grasp_planner::gripper::MeshSpec {
+            vertices_m: vec![
+                [0.01, -0.008, -0.008],
+                [0.01, 0.008, -0.008],
+                [0.01, 0.008, 0.008],
+            ],
+            triangles: vec![[0, 2, 1]],
+            spacing_m: 1e-300,
+        }),
+        ..Default::default()
+    };
+    let mut many_fingers = base.clone();
+    many_fingers.fingers = vec![base.fingers[1].clone(); 2000];
+    let pin = grasp_planner::synthetic::cylinder(0.01, 0.08, 0.002, false);
+    Ok([
+        ("mesh spacing 1e-300 m", tiny_spacing),
+        ("2000 fingers", many_fingers),
+    ]
+    .into_iter()
+    .map(|(what, spec)| {
+        let request = v1::PlanGraspsRequest {
+            cloud: Some(convert::encode_cloud(&pin, "base")),
+            gripper: Some(v1::GripperRef {
+                source: Some(v1::gripper_ref::Source::Spec(convert::to_gripper_spec(
+                    &spec,
+                ))),
+            }),
+            max_grasps: 1,
+            max_isf_runs: 5,
+            ..Default::default()
+        };
+        (what, request)
+    })
+    .collect())
+}
+
+async fn hostile_specs(urls: &[String], pid: u32, args: &Args) -> anyhow::Result<Vec<HostileRow>> {
+    let client = connect(urls, Duration::from_secs(10)).await?;
+    let mut rows = Vec::new();
+    for (what, request) in hostile_requests()? {
+        let (mut latencies, mut codes) = (Vec::new(), Vec::new());
+        for _ in 0..args.hostile_calls.max(1) {
+            let t = Instant::now();
+            let reply = client.plan(request.clone()).await;
+            latencies.push(ms(t.elapsed()));
+            let code = match reply {
+                Ok(_) => "OK".to_owned(),
+                Err(ClientError::Status(s)) => format!("{:?}", s.code()),
+                Err(e) => e.to_string(),
+            };
+            if !codes.contains(&code) {
+                codes.push(code);
+            }
+        }
+        let max = latencies.iter().copied().fold(0.0, f64::max);
+        rows.push(HostileRow {
+            what,
+            request_bytes: prost::Message::encoded_len(&request),
+            calls: latencies.len(),
+            codes,
+            latency_p50_ms: percentile(&mut latencies, 0.5),
+            latency_max_ms: max,
+            rss_after_mb: memory(pid).0 / MB,
+        });
+    }
+    Ok(rows)
+}
+
 async fn short_deadline(
     urls: &[String],
     requests: &Arc<Vec<v1::PlanGraspsRequest>>,
@@ -220,24 +338,38 @@ async fn short_deadline(
         warm.plan(r.clone()).await?;
     }
     let client = connect(urls, deadline).await?;
-    let (mut ok, mut latencies) = (0, Vec::new());
+    let (mut ok, mut with_grasps, mut latencies) = (0, 0, Vec::new());
+    let (mut prepare, mut plan) = (vec![f64::NAN], vec![f64::NAN]);
     for i in 0..args.deadline_calls {
         let request = requests[i % requests.len()].clone();
         let t = Instant::now();
         let reply = client.plan(request).await;
         latencies.push(ms(t.elapsed()));
-        if reply.is_ok_and(|r| !r.grasps.is_empty()) {
+        if let Ok(r) = reply {
+            let stats = r.stats.unwrap_or_default();
+            prepare.push(stats.prepare_s * 1e3);
+            plan.push(stats.elapsed_s * 1e3);
             ok += 1;
+            with_grasps += usize::from(!r.grasps.is_empty());
+        }
+    }
+    // Without an answer the medians are NaN.
+    for v in [&mut prepare, &mut plan] {
+        if v.len() > 1 {
+            v.remove(0);
         }
     }
     let max = latencies.iter().copied().fold(0.0, f64::max);
     Ok(DeadlineRow {
         deadline_ms: args.deadline_ms,
         calls: args.deadline_calls,
-        ok_with_grasps: ok,
+        ok,
         ok_share: ok as f64 / args.deadline_calls as f64,
+        ok_with_grasps: with_grasps,
         latency_p50_ms: percentile(&mut latencies, 0.5),
         latency_max_ms: max,
+        server_prepare_p50_ms: percentile(&mut prepare, 0.5),
+        server_plan_p50_ms: percentile(&mut plan, 0.5),
     })
 }
 

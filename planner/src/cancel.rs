@@ -43,6 +43,12 @@ impl Cancel {
         self.requested.store(true, Ordering::Relaxed);
     }
 
+    /// The deadline, if there is one.
+    #[must_use]
+    pub fn deadline(&self) -> Option<Instant> {
+        self.deadline
+    }
+
     /// Whether the work must stop, and why.
     #[must_use]
     pub fn check(&self) -> Option<Stopped> {

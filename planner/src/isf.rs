@@ -113,6 +113,10 @@ pub struct IsfParams {
     /// lies below: the start's depth is the explorer's reading of where the flanks are, and
     /// this keeps the fit near it. Fingertips that fix the depth by their shape need no pull.
     pub depth_prior_weight: Real,
+    /// When set, a run still going at this instant (monotonic clock) stops with
+    /// [`StopReason::OutOfTime`]: the planner passes its deadline, so that one run cannot
+    /// carry a plan past it.
+    pub stop_at: Option<std::time::Instant>,
 }
 
 /// A soft constraint that pulls the approach axis toward a preferred direction.
@@ -139,6 +143,7 @@ impl Default for IsfParams {
             min_step_m: 5e-6,
             approach_prior: None,
             depth_prior_weight: 0.25,
+            stop_at: None,
         }
     }
 }
@@ -172,6 +177,8 @@ pub enum StopReason {
     NotAntipodal,
     /// The solve produced a non-finite value (degenerate geometry).
     NumericalFailure,
+    /// [`IsfParams::stop_at`] passed before the run ended.
+    OutOfTime,
 }
 
 impl StopReason {
@@ -314,6 +321,14 @@ pub fn isf(
         stop = StopReason::IterationCap;
         // Line 6: iterate until η ∈ [1 − ε_l, 1 + ε_l] or I_l iterations.
         while it < max_iter {
+            if params
+                .stop_at
+                .is_some_and(|t| std::time::Instant::now() >= t)
+            {
+                stop = StopReason::OutOfTime;
+                iterations_per_level[level] = it;
+                break 'levels;
+            }
             it += 1;
             // Line 7: e_{s,p} ← e_s.
             let e_sp = e_s;

@@ -9,8 +9,8 @@ use grasp_planner::collision::{ExecutionError, GripperGeometry, Hit, Obstacles, 
 use grasp_planner::math::{Pose, Real, Vector3};
 use grasp_planner::reach::RobotModel;
 use grasp_planner::{
-    Aabb, ApproachConstraint, BinSpec, Grasp, Mode, ObjectSurface, PlanError, PlanRequest,
-    PlanStop, PointCloud, catalogue, plan, synthetic,
+    Aabb, ApproachConstraint, BinSpec, Cancel, Grasp, IsfParams, IsfStart, Mode, ObjectSurface,
+    PlanError, PlanRequest, PlanStop, PointCloud, StopReason, catalogue, plan, synthetic,
 };
 
 /// A 20 mm pin lying along `y` at `(x, y)` on the floor.
@@ -616,4 +616,65 @@ fn a_gripper_with_turned_tool_axes_gives_the_same_plan_turned() {
     }
     // Not every built-in finds grasps on 20 mm pins, but some must, or nothing was compared.
     assert!(compared >= 5, "{compared} grasps compared");
+}
+
+/// Regression: a batch under way ignored the deadline (a plan overran a 50 ms deadline by a
+/// whole batch, 15–30 ms on a heavy cloud). A deadline already passed stops planning before
+/// any run counts, and a deadline in the middle of planning stops it there.
+#[test]
+fn planning_stops_at_the_deadline_even_inside_a_batch() {
+    let surface = two_pins();
+    let gripper = catalogue::builtin("default").unwrap();
+    let passed = Cancel::with_deadline(Some(std::time::Instant::now()));
+    let r =
+        grasp_planner::plan_streaming(&surface, &gripper, &many_runs(1000), &passed, &mut |_| true)
+            .unwrap();
+    assert_eq!(r.stats.stop, PlanStop::TimeBudget);
+    assert_eq!(r.stats.isf_runs, 0, "a run was counted after the deadline");
+    assert!(r.grasps.is_empty());
+
+    // One batch of 64 runs, timed whole; then the same batch with a quarter of that as its
+    // budget must end near the budget (within one run or check), not with the batch.
+    let batch = PlanRequest {
+        batch_size: 64,
+        ..many_runs(64)
+    };
+    let whole = plan(&surface, &gripper, &batch).unwrap();
+    assert_eq!(whole.stats.isf_runs, 64);
+    let budget_s = whole.stats.elapsed_s / 4.0;
+    let cut = grasp_planner::plan(
+        &surface,
+        &gripper,
+        &PlanRequest {
+            time_budget_s: Some(budget_s),
+            ..batch
+        },
+    )
+    .unwrap();
+    assert_eq!(cut.stats.stop, PlanStop::TimeBudget);
+    assert!(cut.stats.isf_runs < 64, "{:?}", cut.stats);
+    assert!(
+        cut.stats.elapsed_s < 0.6 * whole.stats.elapsed_s,
+        "a {budget_s} s budget took {} s, the whole batch {} s",
+        cut.stats.elapsed_s,
+        whole.stats.elapsed_s
+    );
+}
+
+#[test]
+fn an_isf_run_past_its_stop_time_is_out_of_time_and_unusable() {
+    let surface = two_pins();
+    let gripper = catalogue::builtin("default").unwrap();
+    let params = IsfParams {
+        stop_at: Some(std::time::Instant::now()),
+        ..IsfParams::default()
+    };
+    let start = IsfStart {
+        scene_from_tool: top_down([0.0, 0.0, 0.01], 0.0),
+        width_m: 0.02,
+    };
+    let r = grasp_planner::isf(&surface, &gripper, &start, &params).unwrap();
+    assert_eq!(r.stop, StopReason::OutOfTime);
+    assert!(!r.stop.is_usable());
+    assert_eq!(r.iterations_per_level.iter().sum::<usize>(), 0);
 }

@@ -21,9 +21,11 @@ const STREAM_BUFFER: usize = 16;
 /// The shortest time budget handed to the planner (it then returns what it has).
 const MIN_BUDGET_S: f64 = 1e-3;
 
-/// Time kept back from the client's deadline to encode and send the reply.
+/// Time kept back from the client's deadline to encode and send the reply, and for the
+/// planner's last uninterruptible step (reading one part, one collision check): a tenth of
+/// the time, plus 3 ms, at most 100 ms.
 fn reply_margin(remaining: Duration) -> Duration {
-    (remaining / 10).clamp(Duration::from_millis(2), Duration::from_millis(100))
+    (remaining / 10 + Duration::from_millis(3)).min(Duration::from_millis(100))
 }
 
 /// A checked planning request holding its plan slot.

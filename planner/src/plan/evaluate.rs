@@ -5,7 +5,7 @@ use std::borrow::Cow;
 use std::time::Instant;
 
 use crate::collision::{GripperGeometry, Hit, Obstacles, Pick};
-use crate::isf::{ApproachPrior, IsfParams, IsfResult, evaluate_grasp, isf};
+use crate::isf::{ApproachPrior, IsfParams, IsfResult, StopReason, evaluate_grasp, isf};
 use crate::math::Real;
 use crate::reach::approach_within;
 use nalgebra::Translation3 as Translation;
@@ -74,6 +74,8 @@ impl<'s, 'a> Evaluator<'s, 'a> {
                 weight_m: Gates::APPROACH_PRIOR_WEIGHT_M,
             });
         }
+        // A run stops at the plan's deadline (or at the caller's own, if earlier).
+        isf.stop_at = [isf.stop_at, scene.stop_at].into_iter().flatten().min();
         isf.validate()?;
         Ok(Self {
             scene,
@@ -82,8 +84,12 @@ impl<'s, 'a> Evaluator<'s, 'a> {
         })
     }
 
-    /// One ISF run and the checks of its result.
-    pub(super) fn evaluate(&self, proposal: &Proposal) -> Evaluated {
+    /// One ISF run and the checks of its result; `None` when the plan's time ran out before
+    /// the run or during it (nothing was learnt).
+    pub(super) fn evaluate(&self, proposal: &Proposal) -> Option<Evaluated> {
+        if self.scene.out_of_time() {
+            return None;
+        }
         let t = Instant::now();
         let Ok(fit) = isf(
             self.scene.surface,
@@ -91,13 +97,17 @@ impl<'s, 'a> Evaluator<'s, 'a> {
             &proposal.start,
             &self.isf,
         ) else {
-            return Evaluated {
+            return Some(Evaluated {
                 outcome: Outcome::FitFailed,
                 iterations: 0,
                 isf_s: t.elapsed().as_secs_f64(),
                 checks_s: 0.0,
-            };
+            });
         };
+        // The checks below cost milliseconds too (collision along the pick, at each opening).
+        if fit.stop == StopReason::OutOfTime || self.scene.out_of_time() {
+            return None;
+        }
         let isf_s = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let outcome = match self.check(&fit) {
@@ -108,12 +118,12 @@ impl<'s, 'a> Evaluator<'s, 'a> {
             }
             Err(rejected) => rejected,
         };
-        Evaluated {
+        Some(Evaluated {
             outcome,
             iterations: fit.iterations_per_level.iter().sum(),
             isf_s,
             checks_s: t.elapsed().as_secs_f64(),
-        }
+        })
     }
 
     /// Whether a fit fails the quality gates.

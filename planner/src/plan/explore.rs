@@ -15,6 +15,8 @@
 //! peak), and can wrap a [`Bandit`] to fall back on when its proposals stop paying, tagging
 //! each start's [`Proposal::source`] so the grasps say which explorer found them.
 
+use std::time::Instant;
+
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -41,6 +43,9 @@ pub struct Scene<'a> {
     pub region: Vec<usize>,
     /// Per cloud point, whether it lies on the declared bin's surfaces.
     pub on_bin: Vec<bool>,
+    /// When planning must end: the earlier of the time budget's end and the caller's
+    /// deadline. An explorer stops proposing once it has passed (see [`Scene::out_of_time`]).
+    pub stop_at: Option<Instant>,
 }
 
 impl<'a> Scene<'a> {
@@ -50,6 +55,7 @@ impl<'a> Scene<'a> {
         surface: &'a ObjectSurface,
         gripper: &'a Gripper,
         request: &'a PlanRequest,
+        stop_at: Option<Instant>,
     ) -> Result<Self, PlanError> {
         let points = surface.cloud().points();
         let on_bin: Vec<bool> = match &request.bin {
@@ -74,7 +80,14 @@ impl<'a> Scene<'a> {
             request,
             region,
             on_bin,
+            stop_at,
         })
+    }
+
+    /// Whether planning's time is up (the budget or the caller's deadline).
+    #[must_use]
+    pub fn out_of_time(&self) -> bool {
+        self.stop_at.is_some_and(|t| Instant::now() >= t)
     }
 }
 
@@ -363,7 +376,12 @@ impl Explorer for Bandit {
     ) {
         let mut virtual_pulls = vec![0usize; self.arms.len()];
         let (start_len, mut too_wide) = (out.len(), 0);
-        while out.len() - start_len < count && too_wide < count * Self::MAX_TOO_WIDE_PER_START {
+        // Reading the part around each anchor costs milliseconds on a dense cloud: a batch
+        // ends short when the time is up.
+        while out.len() - start_len < count
+            && too_wide < count * Self::MAX_TOO_WIDE_PER_START
+            && !scene.out_of_time()
+        {
             let k = choose_arm(&self.arms, &virtual_pulls);
             let anchor = if self.arms[k].pulls + virtual_pulls[k] == 0 {
                 self.arms[k].medoid

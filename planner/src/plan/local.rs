@@ -269,7 +269,7 @@ mod tests {
             }),
             ..PlanRequest::default()
         };
-        let scene = Scene::prepare(&surface, &gripper, &request).unwrap();
+        let scene = Scene::prepare(&surface, &gripper, &request, None).unwrap();
         let mut seen = Vec::new();
         let down = -Vector3::z();
         let anchor = nearest(&surface, [0.012, -0.005, 0.020]);

@@ -205,8 +205,20 @@ pub fn plan_with_explorer<E: Explorer>(
 ) -> Result<PlanResult, PlanError> {
     let t0 = Instant::now();
     request.validate()?;
+    // When the time is up: the budget's end or the caller's deadline, whichever is first.
+    // Batches are not started past it, and a batch under way stops proposing and
+    // evaluating at it, so a deadline is kept to within one ISF run.
+    let stop_at = [
+        request
+            .time_budget_s
+            .and_then(|b| t0.checked_add(std::time::Duration::try_from_secs_f64(b).ok()?)),
+        cancel.deadline(),
+    ]
+    .into_iter()
+    .flatten()
+    .min();
     // Prepare.
-    let scene = Scene::prepare(surface, gripper, request)?;
+    let scene = Scene::prepare(surface, gripper, request, stop_at)?;
     let mut explorer = explorer(&scene);
     let evaluator = Evaluator::new(&scene)?;
     let mut stats = PlanStats {
@@ -234,10 +246,15 @@ pub fn plan_with_explorer<E: Explorer>(
         proposals.truncate(count);
         stats.explore_s += t.elapsed().as_secs_f64();
         if proposals.is_empty() {
-            break PlanStop::Exhausted;
+            break if scene.out_of_time() {
+                PlanStop::TimeBudget
+            } else {
+                PlanStop::Exhausted
+            };
         }
-        // Evaluate in parallel; consume in proposal order (deterministic).
-        let outcomes: Vec<Evaluated> = proposals
+        // Evaluate in parallel; consume in proposal order (deterministic). A proposal whose
+        // turn comes after the time is up, or whose run the deadline cut, counts for nothing.
+        let outcomes: Vec<Option<Evaluated>> = proposals
             .par_iter()
             .map(|p| evaluator.evaluate(p))
             .collect();
@@ -245,6 +262,10 @@ pub fn plan_with_explorer<E: Explorer>(
         // Record.
         let mut stop = None;
         for (proposal, evaluated) in proposals.iter().zip(outcomes) {
+            let Some(evaluated) = evaluated else {
+                stop = Some(PlanStop::TimeBudget);
+                break;
+            };
             stats.record(&evaluated);
             let offered = grasps.offer(&evaluated.outcome);
             let duplicate = offered == Offered::Duplicate;
