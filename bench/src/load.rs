@@ -14,7 +14,6 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use anyhow::Context;
 use grasp_client::{ClientConfig, ClientError, GraspClient};
 use grasp_proto::{convert, v1};
 use serde::Serialize;
@@ -172,8 +171,13 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report)?);
-        return Ok(());
+    } else {
+        print_report(&report);
     }
+    Ok(())
+}
+
+fn print_report(report: &Report) {
     for h in &report.hostile {
         println!(
             "hostile {} ({} B request): {} calls, {:?}, p50 {:.2} ms, max {:.2} ms, server RSS after {:.0} MB",
@@ -237,7 +241,6 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             r.after_rss_mb
         );
     }
-    Ok(())
 }
 
 async fn connect(urls: &[String], deadline: Duration) -> anyhow::Result<GraspClient> {
@@ -252,53 +255,31 @@ async fn connect(urls: &[String], deadline: Duration) -> anyhow::Result<GraspCli
 }
 
 /// The hostile gripper specs of phase 0, on a small pin.
-fn hostile_requests() -> anyhow::Result<Vec<(&'static str, v1::PlanGraspsRequest)>> {
-    let base = grasp_planner::catalogue::builtin("default")
-        .context("the default gripper")?
-        .spec()
-        .clone();
-    let mut tiny_spacing = base.clone();
-    tiny_spacing.fingers[1].surface = grasp_planner::gripper::SurfaceSpec {
-        mesh: Some(grasp_planner::gripper::MeshSpec {
-            vertices_m: vec![
-                [0.01, -0.008, -0.008],
-                [0.01, 0.008, -0.008],
-                [0.01, 0.008, 0.008],
-            ],
-            triangles: vec![[0, 2, 1]],
-            spacing_m: 1e-300,
-        }),
-        ..Default::default()
-    };
-    let mut many_fingers = base.clone();
-    many_fingers.fingers = vec![base.fingers[1].clone(); 2000];
+fn hostile_requests() -> Vec<(&'static str, v1::PlanGraspsRequest)> {
     let pin = grasp_planner::synthetic::cylinder(0.01, 0.08, 0.002, false);
-    Ok([
-        ("mesh spacing 1e-300 m", tiny_spacing),
-        ("2000 fingers", many_fingers),
-    ]
-    .into_iter()
-    .map(|(what, spec)| {
-        let request = v1::PlanGraspsRequest {
-            cloud: Some(convert::encode_cloud(&pin, "base")),
-            gripper: Some(v1::GripperRef {
-                source: Some(v1::gripper_ref::Source::Spec(convert::to_gripper_spec(
-                    &spec,
-                ))),
-            }),
-            max_grasps: 1,
-            max_isf_runs: 5,
-            ..Default::default()
-        };
-        (what, request)
-    })
-    .collect())
+    grasp_planner::synthetic::hostile_gripper_specs()
+        .into_iter()
+        .map(|(what, spec)| {
+            let request = v1::PlanGraspsRequest {
+                cloud: Some(convert::encode_cloud(&pin, "base")),
+                gripper: Some(v1::GripperRef {
+                    source: Some(v1::gripper_ref::Source::Spec(convert::to_gripper_spec(
+                        &spec,
+                    ))),
+                }),
+                max_grasps: 1,
+                max_isf_runs: 5,
+                ..Default::default()
+            };
+            (what, request)
+        })
+        .collect()
 }
 
 async fn hostile_specs(urls: &[String], pid: u32, args: &Args) -> anyhow::Result<Vec<HostileRow>> {
     let client = connect(urls, Duration::from_secs(10)).await?;
     let mut rows = Vec::new();
-    for (what, request) in hostile_requests()? {
+    for (what, request) in hostile_requests() {
         let (mut latencies, mut codes) = (Vec::new(), Vec::new());
         for _ in 0..args.hostile_calls.max(1) {
             let t = Instant::now();

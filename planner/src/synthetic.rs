@@ -122,3 +122,35 @@ pub fn transformed(cloud: &PointCloud, pose: &Pose) -> PointCloud {
         None => PointCloud::new(points).unwrap_or_default(),
     }
 }
+
+/// Gripper specs that once crashed or bloated a server, for the regression tests and the load
+/// benchmark, each with what it is: a finger mesh sampled every 1e-300 m (the sample count
+/// wrapped and sampling ran until memory ran out) and 2000 fingers (the contact-point cap was
+/// checked only after everything was sampled). Both must be refused before anything is
+/// sampled. Built on the `flat` jaw, whose pads are two triangles each.
+#[must_use]
+pub fn hostile_gripper_specs() -> Vec<(&'static str, crate::GripperSpec)> {
+    use crate::gripper::{MeshSpec, SurfaceSpec};
+    let Some(base) = crate::catalogue::builtin("flat").map(|g| g.spec().clone()) else {
+        return Vec::new();
+    };
+    let mut tiny_spacing = base.clone();
+    tiny_spacing.fingers[1].surface = SurfaceSpec {
+        mesh: Some(MeshSpec {
+            vertices_m: vec![
+                [0.01, -0.008, -0.008],
+                [0.01, 0.008, -0.008],
+                [0.01, 0.008, 0.008],
+            ],
+            triangles: vec![[0, 2, 1]],
+            spacing_m: 1e-300,
+        }),
+        ..SurfaceSpec::default()
+    };
+    let mut many_fingers = base.clone();
+    many_fingers.fingers = vec![base.fingers[1].clone(); 2000];
+    vec![
+        ("mesh spacing 1e-300 m", tiny_spacing),
+        ("2000 fingers", many_fingers),
+    ]
+}

@@ -994,29 +994,9 @@ async fn preparing_a_cloud_obeys_the_deadline_and_the_neighbour_cap() {
 async fn hostile_gripper_specs_are_refused_at_once() {
     let server = Server::start(&[]);
     let client = server.client().await;
-    let base = grasp_planner::catalogue::builtin("default")
-        .unwrap()
-        .spec()
-        .clone();
-    let mut tiny_spacing = base.clone();
-    tiny_spacing.fingers[1].surface = grasp_planner::gripper::SurfaceSpec {
-        mesh: Some(grasp_planner::gripper::MeshSpec {
-            vertices_m: vec![
-                [0.01, -0.008, -0.008],
-                [0.01, 0.008, -0.008],
-                [0.01, 0.008, 0.008],
-            ],
-            triangles: vec![[0, 2, 1]],
-            spacing_m: 1e-300,
-        }),
-        ..Default::default()
-    };
-    let mut many_fingers = base.clone();
-    many_fingers.fingers = vec![base.fingers[1].clone(); 2000];
-    for (what, spec, needle) in [
-        ("tiny mesh spacing", tiny_spacing, "points"),
-        ("2000 fingers", many_fingers, "fingers has 2000"),
-    ] {
+    let specs = grasp_planner::synthetic::hostile_gripper_specs();
+    assert_eq!(specs.len(), 2);
+    for ((what, spec), needle) in specs.into_iter().zip(["points", "fingers has 2000"]) {
         let mut request = plan_request(&pin_cloud(), 1, 5, 0);
         request.gripper = Some(v1::GripperRef {
             source: Some(v1::gripper_ref::Source::Spec(convert::to_gripper_spec(
