@@ -127,15 +127,16 @@ pub fn transformed(cloud: &PointCloud, pose: &Pose) -> PointCloud {
 /// benchmark, each with what it is: a finger mesh sampled every 1e-300 m (the sample count
 /// wrapped and sampling ran until memory ran out) and 2000 fingers (the contact-point cap was
 /// checked only after everything was sampled). Both must be refused before anything is
-/// sampled. Built on the `flat` jaw, whose pads are two triangles each.
+/// sampled. Built on the `flat` jaw; their fingers are one triangle each and carry no
+/// collision bodies, so the requests stay small (tens of kilobytes), as the ones that did the
+/// damage were.
 #[must_use]
 pub fn hostile_gripper_specs() -> Vec<(&'static str, crate::GripperSpec)> {
     use crate::gripper::{MeshSpec, SurfaceSpec};
     let Some(base) = crate::catalogue::builtin("flat").map(|g| g.spec().clone()) else {
         return Vec::new();
     };
-    let mut tiny_spacing = base.clone();
-    tiny_spacing.fingers[1].surface = SurfaceSpec {
+    let triangle = |spacing_m| SurfaceSpec {
         mesh: Some(MeshSpec {
             vertices_m: vec![
                 [0.01, -0.008, -0.008],
@@ -143,12 +144,17 @@ pub fn hostile_gripper_specs() -> Vec<(&'static str, crate::GripperSpec)> {
                 [0.01, 0.008, 0.008],
             ],
             triangles: vec![[0, 2, 1]],
-            spacing_m: 1e-300,
+            spacing_m,
         }),
         ..SurfaceSpec::default()
     };
-    let mut many_fingers = base.clone();
-    many_fingers.fingers = vec![base.fingers[1].clone(); 2000];
+    let mut tiny_spacing = base.clone();
+    tiny_spacing.fingers[1].surface = triangle(1e-300);
+    let mut bare = base.fingers[1].clone();
+    bare.surface = triangle(0.001);
+    bare.collision.clear();
+    let mut many_fingers = base;
+    many_fingers.fingers = vec![bare; 2000];
     vec![
         ("mesh spacing 1e-300 m", tiny_spacing),
         ("2000 fingers", many_fingers),
