@@ -1,11 +1,13 @@
 //! The simulated bin-picking cell: a parts library, a bin filled from a seed and settled with
 //! rigid-body physics (rapier), two stereo cameras that see what real sensors see (occlusion,
-//! shadows, noise, dropout), depth images, and a physics lift test of a grasp.
+//! shadows, noise, dropout), depth images, a physics lift test of a grasp, and the cell as a
+//! stateful world ([`SimCell`]) that device simulators drive.
 //!
 //! Everything is deterministic for a given seed. This crate is a test fixture and data
 //! source for the planner; the planner must never depend on it.
 
 pub mod camera;
+pub mod cell;
 pub mod io;
 pub mod lift;
 pub mod mesh;
@@ -17,6 +19,7 @@ use grasp_planner::PointCloud;
 use serde::{Deserialize, Serialize};
 
 pub use camera::{BIN_LABEL, NoiseModel, Scan, SceneMesh, StereoCamera, scan};
+pub use cell::{JawReport, SimCell};
 pub use lift::{LiftError, LiftFailure, LiftOutcome, LiftParams, lift_test};
 pub use mesh::{Mesh, MeshError};
 pub use parts::{Part, PartError};
@@ -94,6 +97,21 @@ pub fn generate_scene_with_progress(
     config: &SceneConfig,
     progress: &mut dyn FnMut(&str),
 ) -> Result<SimScene, SceneError> {
+    let scene = settle_scene(config, progress)?;
+    let (scans, cloud) = scan_scene(&scene, progress)?;
+    Ok(SimScene {
+        scene,
+        scans,
+        cloud,
+    })
+}
+
+/// Draws and settles the parts of a scene, without scanning it (a [`SimCell`] scans as it
+/// goes).
+pub fn settle_scene(
+    config: &SceneConfig,
+    progress: &mut dyn FnMut(&str),
+) -> Result<Scene, SceneError> {
     let parts = scene::settle(
         &config.bin,
         &config.templates,
@@ -102,18 +120,12 @@ pub fn generate_scene_with_progress(
         config.seed,
         progress,
     )?;
-    let scene = Scene {
+    Ok(Scene {
         preset: config.preset,
         seed: config.seed,
         bin: config.bin,
         parts,
         cameras: config.cameras.to_vec(),
-    };
-    let (scans, cloud) = scan_scene(&scene, progress)?;
-    Ok(SimScene {
-        scene,
-        scans,
-        cloud,
     })
 }
 

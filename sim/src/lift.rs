@@ -237,20 +237,16 @@ pub fn lift_test(
         world.add_part(placed, placed.pose().cast());
     }
     let palm_pose: Isometry3<f32> = base_from_tool.cast();
-    let (palm, fingers) = hand.spawn(&mut world, &palm_pose, gripper, params, d_min - d0);
-    let finger_width = |world: &World| {
-        let palm_inv = world.bodies[palm].position().inverse();
-        let mut width = d0;
-        for ((body, _), finger) in fingers.iter().zip(gripper.fingers()) {
-            let offset = (palm_inv * world.bodies[*body].position())
-                .translation
-                .vector
-                .cast::<f64>();
-            let m = finger.motion;
-            width += offset.dot(&m) / m.norm_squared() / gripper.fingers().len() as f64;
-        }
-        width
-    };
+    let spawned = hand.spawn(
+        &mut world,
+        &palm_pose,
+        gripper,
+        params.grip_force_n,
+        d_min - d0,
+    );
+    spawned.drive(&mut world, gripper, -params.close_speed_m_s, None);
+    let palm = spawned.palm;
+    let finger_width = |world: &World| spawned.width_m(world, gripper);
     let max_close_steps =
         (((open - d_min) / params.close_speed_m_s + 0.3) / f64::from(DT_S)) as usize;
     let (mut last_width, mut still) = (open, 0usize);
@@ -270,33 +266,11 @@ pub fn lift_test(
     let closed_width_m = finger_width(&world);
 
     // Which part is between all the fingers?
-    let touched: Vec<Vec<usize>> = fingers
-        .iter()
-        .map(|(_, colliders)| {
-            let mut parts: Vec<usize> = colliders
-                .iter()
-                .flat_map(|c| world.touching(*c))
-                .filter_map(|c| world.parent(c))
-                .filter_map(|b| world.part_bodies.iter().position(|p| *p == b))
-                .collect();
-            parts.sort_unstable();
-            parts.dedup();
-            parts
-        })
-        .collect();
-    let held = touched.first().and_then(|first| {
-        first
-            .iter()
-            .copied()
-            .find(|k| touched.iter().all(|t| t.contains(k)))
-    });
+    let (held, touched) = spawned.held_part(&world);
     let Some(part) = held else {
-        let mut touching: Vec<usize> = touched.into_iter().flatten().collect();
-        touching.sort_unstable();
-        touching.dedup();
         return Ok(LiftOutcome {
             closed_width_m,
-            ..outcome(LiftFailure::NothingGrasped { touching }, None)
+            ..outcome(LiftFailure::NothingGrasped { touching: touched }, None)
         });
     };
     let relative = |world: &World| {
@@ -386,12 +360,14 @@ impl Obstacles {
 type Solids = Vec<(Isometry3<f32>, SharedShape)>;
 
 /// The gripper as solids in the tool frame with the jaw at a given opening.
-struct Hand {
+pub(crate) struct Hand {
     /// Palm solids.
     palm: Solids,
     /// Per finger: its solids in the finger frame (= tool frame at `d0`), and the finger frame's
     /// offset from the tool frame at the opening.
     fingers: Vec<(Solids, Vector3)>,
+    /// The opening it was made at, less `d0`: the widest the jaw opens in a world.
+    max_from_d0_m: f64,
 }
 
 fn body_shape(body: &Body) -> Option<(Isometry3<f32>, SharedShape)> {
@@ -412,7 +388,7 @@ fn body_shape(body: &Body) -> Option<(Isometry3<f32>, SharedShape)> {
 }
 
 impl Hand {
-    fn new(gripper: &Gripper, opening_from_d0_m: f64) -> Self {
+    pub(crate) fn new(gripper: &Gripper, opening_from_d0_m: f64) -> Self {
         let palm = gripper.palm().iter().filter_map(body_shape).collect();
         let fingers = gripper
             .fingers()
@@ -431,7 +407,11 @@ impl Hand {
                 (solids, finger.motion * opening_from_d0_m)
             })
             .collect();
-        Self { palm, fingers }
+        Self {
+            palm,
+            fingers,
+            max_from_d0_m: opening_from_d0_m,
+        }
     }
 
     /// The first obstacle any hand solid overlaps with the tool at `base_from_tool`.
@@ -466,16 +446,17 @@ impl Hand {
     }
 
     /// Adds the hand to a world: a kinematic palm at `palm_pose`, and one dynamic body per
-    /// finger on a prismatic joint, driven closed. Returns the palm and, per finger, its body
-    /// and colliders.
-    fn spawn(
+    /// finger on a prismatic joint whose motor pushes with at most `grip_force_n`; the jaw
+    /// is still until [`SpawnedHand::drive`] moves it. `closed_from_d0_m` is the closed
+    /// jaw's width less `d0`.
+    pub(crate) fn spawn(
         &self,
         world: &mut World,
         palm_pose: &Isometry3<f32>,
         gripper: &Gripper,
-        params: &LiftParams,
+        grip_force_n: f64,
         closed_from_d0_m: f64,
-    ) -> (RigidBodyHandle, Vec<(RigidBodyHandle, Vec<ColliderHandle>)>) {
+    ) -> SpawnedHand {
         let collider = |(local, shape): &(Isometry3<f32>, SharedShape)| {
             ColliderBuilder::new(shape.clone())
                 .position(*local)
@@ -511,12 +492,155 @@ impl Hand {
             let s_closed = (m * closed_from_d0_m) as f32;
             let joint = PrismaticJointBuilder::new(axis)
                 .limits([s_closed.min(s_open), s_open.max(s_closed)])
-                .motor_velocity(-(params.close_speed_m_s * m) as f32, 1e3)
-                .motor_max_force(params.grip_force_n as f32)
+                .motor_velocity(0.0, 1e3)
+                .motor_max_force(grip_force_n as f32)
                 .contacts_enabled(false);
-            world.insert_joint(palm, handle, joint);
-            fingers.push((handle, colliders));
+            let joint = world.insert_joint(palm, handle, joint);
+            fingers.push(SpawnedFinger {
+                body: handle,
+                colliders,
+                joint,
+                stroke_per_width: m,
+            });
         }
-        (palm, fingers)
+        SpawnedHand {
+            palm,
+            fingers,
+            s_range: (closed_from_d0_m, self.max_from_d0_m),
+        }
+    }
+}
+
+/// One finger of a hand in a world.
+pub(crate) struct SpawnedFinger {
+    body: RigidBodyHandle,
+    colliders: Vec<ColliderHandle>,
+    joint: ImpulseJointHandle,
+    /// Joint travel per metre of jaw width (the length of the finger's motion vector).
+    stroke_per_width: f64,
+}
+
+/// A hand added to a world by [`Hand::spawn`].
+pub(crate) struct SpawnedHand {
+    /// The kinematic palm.
+    pub(crate) palm: RigidBodyHandle,
+    fingers: Vec<SpawnedFinger>,
+    /// The jaw's width range less `d0`: closed, widest.
+    s_range: (f64, f64),
+}
+
+impl SpawnedHand {
+    /// The jaw width now, from where the fingers are relative to the palm, metres.
+    pub(crate) fn width_m(&self, world: &World, gripper: &Gripper) -> f64 {
+        let palm_inv = world.bodies[self.palm].position().inverse();
+        let mut width = gripper.d0_m();
+        for (f, finger) in self.fingers.iter().zip(gripper.fingers()) {
+            let offset = (palm_inv * world.bodies[f.body].position())
+                .translation
+                .vector
+                .cast::<f64>();
+            let m = finger.motion;
+            width += offset.dot(&m) / m.norm_squared() / gripper.fingers().len() as f64;
+        }
+        width
+    }
+
+    /// Drives the jaw at `speed_m_s` (negative: closing) toward `target_width_m`, where the
+    /// fingers stop (`None`: the jaw's limit); the motor's force bound stops them on a part.
+    pub(crate) fn drive(
+        &self,
+        world: &mut World,
+        gripper: &Gripper,
+        speed_m_s: f64,
+        target_width_m: Option<f64>,
+    ) {
+        let d0 = gripper.d0_m();
+        let (closed, widest) = self.s_range;
+        let target = target_width_m.map_or(if speed_m_s < 0.0 { closed } else { widest }, |w| {
+            (w - d0).clamp(closed, widest)
+        });
+        for f in &self.fingers {
+            let m = f.stroke_per_width;
+            let (lo, hi) = if speed_m_s < 0.0 {
+                (target, widest)
+            } else {
+                (closed, target)
+            };
+            if let Some(joint) = world.joint_mut(f.joint) {
+                joint
+                    .set_limits(JointAxis::LinX, [(m * lo) as f32, (m * hi) as f32])
+                    .set_motor_velocity(JointAxis::LinX, (speed_m_s * m) as f32, 1e3);
+            }
+        }
+    }
+
+    /// The farthest any part of the hand reaches from the palm's origin, metres (with the jaw
+    /// as it is now).
+    pub(crate) fn reach_m(&self, world: &World) -> f64 {
+        let origin = world.bodies[self.palm].translation();
+        let bodies = std::iter::once(self.palm).chain(self.fingers.iter().map(|f| f.body));
+        let mut reach: f32 = 0.0;
+        for body in bodies {
+            for c in world.bodies[body].colliders() {
+                let aabb = world.colliders[*c].compute_aabb();
+                for corner in aabb.vertices() {
+                    reach = reach.max((corner.coords - origin).norm());
+                }
+            }
+        }
+        f64::from(reach)
+    }
+
+    /// Puts the hand at `palm_pose` at once, fingers where they are relative to the palm, at
+    /// rest: a move through free space, where nothing would touch it.
+    pub(crate) fn teleport(&self, world: &mut World, palm_pose: &Isometry3<f32>) {
+        let palm_from_world = world.bodies[self.palm].position().inverse();
+        for f in &self.fingers {
+            let palm_from_finger = palm_from_world * world.bodies[f.body].position();
+            let body = &mut world.bodies[f.body];
+            body.set_position(palm_pose * palm_from_finger, true);
+            body.set_linvel(nalgebra::Vector3::zeros(), true);
+            body.set_angvel(nalgebra::Vector3::zeros(), true);
+        }
+        world.bodies[self.palm].set_position(*palm_pose, true);
+    }
+
+    /// Sets the bound on each finger's force, newtons.
+    pub(crate) fn set_force(&self, world: &mut World, grip_force_n: f64) {
+        for f in &self.fingers {
+            if let Some(joint) = world.joint_mut(f.joint) {
+                joint.set_motor_max_force(JointAxis::LinX, grip_force_n as f32);
+            }
+        }
+    }
+
+    /// The part touching every finger, if any, and every part touching some finger (sorted).
+    pub(crate) fn held_part(&self, world: &World) -> (Option<usize>, Vec<usize>) {
+        let touched: Vec<Vec<usize>> = self
+            .fingers
+            .iter()
+            .map(|f| {
+                let mut parts: Vec<usize> = f
+                    .colliders
+                    .iter()
+                    .flat_map(|c| world.touching(*c))
+                    .filter_map(|c| world.parent(c))
+                    .filter_map(|b| world.part_bodies.iter().position(|p| *p == b))
+                    .collect();
+                parts.sort_unstable();
+                parts.dedup();
+                parts
+            })
+            .collect();
+        let held = touched.first().and_then(|first| {
+            first
+                .iter()
+                .copied()
+                .find(|k| touched.iter().all(|t| t.contains(k)))
+        });
+        let mut touching: Vec<usize> = touched.into_iter().flatten().collect();
+        touching.sort_unstable();
+        touching.dedup();
+        (held, touching)
     }
 }

@@ -15,6 +15,7 @@ use crate::world::World;
 
 /// The bin: an open box whose inner floor is at `inner_min_m[2]`, robot base frame, metres.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct Bin {
     /// Inner box, lower corner (the floor's top surface is at `z`).
     pub inner_min_m: [f64; 3],

@@ -125,8 +125,13 @@ impl World {
         a: RigidBodyHandle,
         b: RigidBodyHandle,
         joint: impl Into<GenericJoint>,
-    ) {
-        self.joints.insert(a, b, joint, true);
+    ) -> ImpulseJointHandle {
+        self.joints.insert(a, b, joint, true)
+    }
+
+    /// A joint's description, to change its limits or motor (wakes the bodies it joins).
+    pub(crate) fn joint_mut(&mut self, handle: ImpulseJointHandle) -> Option<&mut GenericJoint> {
+        self.joints.get_mut(handle, true).map(|j| &mut j.data)
     }
 
     /// One physics step under gravity.
