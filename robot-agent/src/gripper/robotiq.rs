@@ -114,6 +114,12 @@ impl RobotiqModel {
         to_byte(force_n, self.min_force_n, self.max_force_n)
     }
 
+    /// The grip force of a force byte, newtons.
+    #[must_use]
+    pub fn force_of_byte(&self, byte: u8) -> f64 {
+        from_byte(byte, self.min_force_n, self.max_force_n)
+    }
+
     /// Position bytes per second at a speed byte: the stroke is 255 bytes.
     #[must_use]
     pub fn position_rate_per_s(&self, speed: u8) -> f64 {

@@ -10,6 +10,9 @@
 //!   fingers. Closing stops on it (gOBJ = 2 at the object's width); with no object the
 //!   fingers reach rPR (gOBJ = 3). Removing a held object lets the fingers close on.
 //!   Opening is never blocked (grips from inside are not modelled).
+//! - Physics: with a [`JawPhysics`] (the physics cell), every finger motion is first run
+//!   there, and the width the fingers stop on a part at becomes the object's width; a held
+//!   part the physics cell no longer has between the fingers lets them close on.
 //! - Faults: rGTO before activation is gFLT 0x07, during activation 0x05; rATR releases at
 //!   the slowest speed (0x0B) and ends in 0x0F until rACT is cleared.
 //! - Addresses outside the two blocks are refused with exception 0x02 (illegal data
@@ -113,6 +116,27 @@ impl GripperSimConfig {
     }
 }
 
+/// The physics behind the simulated fingers: the cell in which they really close on parts.
+pub trait JawPhysics: Send + Sync {
+    /// Drives the fingers toward `width_m` at `speed_m_s`, each pushing with at most
+    /// `force_n`, until they stop; returns the width at which they stopped on a part held
+    /// between them, `None` when they hold nothing.
+    fn move_jaws(&self, width_m: f64, speed_m_s: f64, force_n: f64) -> Option<f64>;
+
+    /// Whether a part is still held between the fingers.
+    fn holds(&self) -> bool;
+}
+
+/// A [`JawPhysics`] for `Debug` output.
+#[derive(Clone)]
+struct Physics(Arc<dyn JawPhysics>);
+
+impl std::fmt::Debug for Physics {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("JawPhysics")
+    }
+}
+
 /// A moving finger pair, in position bytes (continuous).
 #[derive(Debug, Clone, Copy)]
 struct Motion {
@@ -134,11 +158,13 @@ struct Jaw {
     object: ObjectStatus,
     object_width_m: Option<f64>,
     fault: u8,
+    physics: Option<Physics>,
 }
 
 impl Jaw {
-    fn new(config: GripperSimConfig) -> Self {
+    fn new(config: GripperSimConfig, physics: Option<Physics>) -> Self {
         Self {
+            physics,
             config,
             command: Command::default(),
             activation: Activation::Reset,
@@ -226,6 +252,14 @@ impl Jaw {
         } else {
             (f64::from(self.command.position), self.command.speed)
         };
+        if let Some(physics) = &self.physics {
+            let model = self.config.model;
+            self.object_width_m = physics.0.move_jaws(
+                model.width_of_position(to.round() as u8),
+                model.speed_of_byte(speed),
+                model.force_of_byte(self.command.force),
+            );
+        }
         self.motion = Some(Motion {
             from: self.position,
             to,
@@ -247,7 +281,7 @@ impl Jaw {
                 object_width_m: self.object_width_m,
                 position: self.position,
                 fault: if new.go { 0x07 } else { 0 },
-                ..Self::new(self.config)
+                ..Self::new(self.config, self.physics.clone())
             };
             return;
         }
@@ -285,6 +319,13 @@ impl Jaw {
 
     fn status(&mut self, now: Instant) -> Status {
         self.update(now);
+        let lost = self.object == ObjectStatus::HeldClosing
+            && self.physics.as_ref().is_some_and(|p| !p.0.holds());
+        if lost {
+            // The part slipped out in the physics cell: the fingers close on.
+            self.object_width_m = None;
+            self.start_motion(now);
+        }
         let holding = self.object == ObjectStatus::HeldClosing;
         Status {
             activate: self.command.activate,
@@ -422,6 +463,15 @@ pub struct GripperSim {
 impl GripperSim {
     /// Validates `config`, binds and starts serving.
     pub async fn start(config: GripperSimConfig) -> Result<Self, SimError> {
+        Self::start_with_physics(config, None).await
+    }
+
+    /// [`GripperSim::start`] with the fingers' motions run in `physics` first, which then
+    /// says what they hold.
+    pub async fn start_with_physics(
+        config: GripperSimConfig,
+        physics: Option<Arc<dyn JawPhysics>>,
+    ) -> Result<Self, SimError> {
         config.validate()?;
         let bind_error = |source| SimError::Bind {
             addr: config.addr,
@@ -430,7 +480,7 @@ impl GripperSim {
         let listener = TcpListener::bind(config.addr).await.map_err(bind_error)?;
         let addr = listener.local_addr().map_err(bind_error)?;
         let registers = Registers {
-            jaw: Arc::new(Mutex::new(Jaw::new(config))),
+            jaw: Arc::new(Mutex::new(Jaw::new(config, physics.map(Physics)))),
             map: config.registers,
         };
         let service = registers.clone();

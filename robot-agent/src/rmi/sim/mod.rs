@@ -11,7 +11,9 @@
 //!   `FRC_Terminate` and closes.
 //! - [`Faults`] injects a dropped connection or an alarm mid-motion.
 //!
-//! The arm, its I/O and its frames persist across sessions.
+//! The arm, its I/O and its frames persist across sessions. With an [`ArmFollower`] (the
+//! physics cell), every motion the arm executes, whole or cut short, moves the follower's
+//! tool along the same way.
 
 pub mod controller;
 pub mod motion;
@@ -37,6 +39,13 @@ pub use motion::Limits;
 use super::wire::{self, FrameError, Kind, Packet, error_id};
 use super::xyzwpr::{JointAngle, Position};
 use crate::simulator::{MAX_DURATION_S, MAX_TIME_SCALE, MIN_SPEED_LIMIT, SimError};
+
+/// What moves with the simulated arm: the physics cell's tool.
+pub trait ArmFollower: Send + Sync {
+    /// The tool went through `base_from_tool` (robot base frame, the current UTool), in
+    /// order, from where it was.
+    fn follow(&self, base_from_tool: &[Pose]);
+}
 
 /// A numbered frame (a tool in the flange frame, or a user frame in the world frame).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -240,6 +249,14 @@ pub struct RmiSim {
 impl RmiSim {
     /// Validates `config`, binds both ports and starts serving.
     pub async fn start(config: RmiSimConfig) -> Result<Self, SimError> {
+        Self::start_with_follower(config, None).await
+    }
+
+    /// [`RmiSim::start`] with `follower` moved along every motion the arm executes.
+    pub async fn start_with_follower(
+        config: RmiSimConfig,
+        follower: Option<Arc<dyn ArmFollower>>,
+    ) -> Result<Self, SimError> {
         config.validate()?;
         let bind = |addr: SocketAddr| async move {
             TcpListener::bind(addr)
@@ -259,7 +276,10 @@ impl RmiSim {
         })?;
         let shared = Arc::new(Shared {
             idle_timeout: Duration::from_secs_f64(config.idle_timeout_s),
-            controller: Mutex::new(Controller::new(config)),
+            controller: Mutex::new(match follower {
+                Some(follower) => Controller::with_follower(config, follower),
+                None => Controller::new(config),
+            }),
             outbox: Mutex::new(Vec::new()),
             wake: Notify::new(),
             busy: AtomicBool::new(false),

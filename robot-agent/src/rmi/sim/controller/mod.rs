@@ -2,6 +2,7 @@
 //! task in [`super`] feeds it packets and the clock, and writes what it returns.
 
 use std::collections::{BTreeMap, VecDeque};
+use std::sync::Arc;
 use std::time::Duration;
 
 use grasp_planner::math::Pose;
@@ -12,7 +13,7 @@ use tokio::time::Instant;
 mod instructions;
 
 use super::motion::{self, Arm};
-use super::{Faults, RmiSimConfig};
+use super::{ArmFollower, Faults, RmiSimConfig};
 use crate::rmi::ProgramStatus;
 use crate::rmi::wire::{Configuration, Kind, Packet, error_id};
 use crate::rmi::xyzwpr::{JointAngle, Position};
@@ -76,7 +77,20 @@ pub struct Controller {
     din: BTreeMap<u16, bool>,
     dout: BTreeMap<u16, bool>,
     instructions_in_session: u32,
+    follower: Option<Follower>,
 }
+
+/// An [`ArmFollower`] for `Debug` output.
+struct Follower(Arc<dyn ArmFollower>);
+
+impl std::fmt::Debug for Follower {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ArmFollower")
+    }
+}
+
+/// Joint travel between the poses handed to an [`ArmFollower`], radians.
+const FOLLOW_STEP_RAD: f64 = 0.02;
 
 impl Controller {
     /// A controller at `config.home`, not initialized.
@@ -101,7 +115,37 @@ impl Controller {
             din: BTreeMap::new(),
             dout: BTreeMap::new(),
             instructions_in_session: 0,
+            follower: None,
         }
+    }
+
+    /// A controller whose arm moves `follower` along every motion it executes (the
+    /// physics cell).
+    #[must_use]
+    pub fn with_follower(config: RmiSimConfig, follower: Arc<dyn ArmFollower>) -> Self {
+        Self {
+            follower: Some(Follower(follower)),
+            ..Self::new(config)
+        }
+    }
+
+    /// The arm is now at `to`: the follower is taken along the joint-interpolated way there.
+    fn arrive(&mut self, to: Joints) {
+        if let Some(follower) = &self.follower {
+            let travel = (0..6)
+                .map(|k| (to[k] - self.joints[k]).abs())
+                .fold(0.0, f64::max);
+            let steps = ((travel / FOLLOW_STEP_RAD).ceil() as usize).clamp(1, 256);
+            let arm = self.arm();
+            let path: Vec<Pose> = (1..=steps)
+                .map(|k| {
+                    let t = k as f64 / steps as f64;
+                    arm.base_from_tool(&motion::interpolate(&self.joints, &to, t))
+                })
+                .collect();
+            follower.0.follow(&path);
+        }
+        self.joints = to;
     }
 
     /// The arm's joints now (between the ends of the executing motion, by its progress).
@@ -139,7 +183,7 @@ impl Controller {
     /// the program aborts and `FRC_SystemFault` goes to the client.
     pub fn raise_alarm(&mut self, code: &str, now: Instant) -> Output {
         let sequence_id = self.executing.as_ref().map(|e| e.queued.sequence_id);
-        self.joints = self.joints(now);
+        self.arrive(self.joints(now));
         self.executing = None;
         self.queue.clear();
         self.alarm = Some(code.to_owned());
@@ -163,7 +207,7 @@ impl Controller {
 
     /// The client went away: RMI stops, like a controller that loses its RMI client.
     pub fn end_session(&mut self, now: Instant) {
-        self.joints = self.joints(now);
+        self.arrive(self.joints(now));
         self.abort();
     }
 
@@ -213,7 +257,7 @@ impl Controller {
             }
             let done = self.executing.take().map(|e| e.queued);
             if let Some(done) = done {
-                self.joints = done.to;
+                self.arrive(done.to);
                 out.packets.push(json!({
                     "Instruction": done.name, "ErrorID": 0, "SequenceID": done.sequence_id,
                 }));
@@ -277,7 +321,7 @@ impl Controller {
                 if self.program == ProgramStatus::Aborted {
                     return refuse(error_id::NOT_RUNNING);
                 }
-                self.joints = self.joints(now);
+                self.arrive(self.joints(now));
                 self.abort();
                 reply(json!({}))
             }
