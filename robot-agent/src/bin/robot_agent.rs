@@ -1,0 +1,88 @@
+//! `robot-agent`: runs the cell described by a TOML file, picking until the bin is empty;
+//! `robot-agent export` writes the experience store as JSON lines.
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::{Parser, Subcommand};
+use grasp_agent::camera::Cameras;
+use grasp_agent::cell::CellConfig;
+use grasp_agent::pick::Agent;
+use grasp_agent::sim_cell::SimulatedCell;
+use grasp_agent::store::Store;
+
+/// The robot agent: cameras, a FANUC controller over RMI and a Robotiq gripper, picking bin
+/// after bin through the grasp planning service.
+#[derive(Debug, Parser)]
+#[command(version)]
+struct Args {
+    /// The cell description (see robot-agent/examples/).
+    #[arg(long, env = "ROBOT_AGENT_CONFIG")]
+    config: PathBuf,
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Writes every attempt in the experience store as one JSON object a line.
+    Export {
+        /// Where to write (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_max_level(tracing::Level::WARN)
+        .init();
+    let args = Args::parse();
+    let cell = CellConfig::load(&args.config)?;
+    if let Some(Command::Export { out }) = args.command {
+        let store = Store::open(&cell.store.path)?;
+        let count = match out {
+            Some(path) => {
+                let mut file = std::fs::File::create(&path)
+                    .with_context(|| format!("creating {}", path.display()))?;
+                store.export(&mut file)?
+            }
+            None => store.export(&mut std::io::stdout().lock())?,
+        };
+        eprintln!("exported {count} attempts");
+        return Ok(());
+    }
+    tracing::info!(config = ?cell, "effective cell description");
+    // The simulated cell, when described, runs here and is reached over loopback.
+    let (sim, rmi_addr, gripper_addr, cameras) = if let Some(sim_config) = &cell.sim {
+        let sim = SimulatedCell::start(&cell, sim_config).await?;
+        let (rmi, gripper) = (sim.rmi_addr(), sim.gripper_addr());
+        let cameras = Cameras::Sim(sim.physics.clone());
+        println!("simulated cell: RMI at {rmi}, gripper at {gripper}");
+        (Some(sim), rmi, gripper, cameras)
+    } else {
+        let rmi = tokio::net::lookup_host((cell.robot.host.as_str(), cell.robot.rmi_port))
+            .await
+            .with_context(|| format!("resolving robot.host {}", cell.robot.host))?
+            .next()
+            .with_context(|| format!("robot.host {} has no address", cell.robot.host))?;
+        (None, rmi, cell.gripper.address, Cameras::replay(&cell)?)
+    };
+    let mut agent = Agent::connect(cell, rmi_addr, gripper_addr, cameras).await?;
+    let summary = agent.run().await?;
+    agent.close().await?;
+    if let Some(sim) = sim {
+        println!(
+            "simulated cell: {} parts left in the bin",
+            sim.physics.lock().parts_left()
+        );
+    }
+    anyhow::ensure!(
+        !matches!(summary.stop, grasp_agent::pick::StopReason::Failures(_)),
+        "stopped after {} failed attempts in a row",
+        summary.failures
+    );
+    Ok(())
+}

@@ -1,0 +1,755 @@
+//! The pick loop: capture → plan → pick the best grasp the arm can execute → next.
+//!
+//! One pick: pre-grasp (joint motion), open to the planned opening, approach (linear), close,
+//! check the gripper's object detection, lift (linear, straight up), verify the part is still
+//! held, drop pose (joint motion), release, home. A grasp that closes on nothing is retreated
+//! from and the next grasp of the same plan is tried; a part lost on the lift disturbed the
+//! bin, so the cell is scanned and planned again. The loop stops when the bin is empty, after
+//! `picking.max_failures_in_a_row` failed attempts in a row, or after `picking.max_picks`.
+//!
+//! Faults: an RMI error (the connection dropped, an alarm) or a gripper error mid-pick ends
+//! the attempt as a fault; the agent recovers (reset and continue, or abort and initialize, or
+//! a new session), re-homes, opens the jaw, and scans and plans again. When recovery fails
+//! the loop ends at once: nothing moves after an unrecovered fault.
+//!
+//! Every attempt is in the experience store before the arm moves for it and completed after.
+//! Poses are base frame here; they meet the user frame in `Agent::uframe_from` and
+//! XYZWPR only in the driver.
+
+use std::net::SocketAddr;
+use std::time::{Duration, Instant};
+
+use grasp_client::{ClientConfig, GraspClient};
+use grasp_planner::PointCloud;
+use grasp_planner::math::Pose;
+use grasp_proto::v1;
+use serde_json::{Value, json};
+
+use crate::camera::Cameras;
+use crate::cell::CellConfig;
+use crate::gripper::driver::Robotiq2fConfig;
+use crate::gripper::robotiq::RegisterMap;
+use crate::gripper::{Gripper, GripperError, JawMove, Robotiq2f};
+use crate::rmi::{RmiDriver, RmiError};
+use crate::robot::{Motion, Robot};
+use crate::store::{NewAttempt, Outcome, Store, cloud_hash};
+
+/// Reconnection tries after a fault before the agent gives up.
+const RECOVERY_TRIES: u32 = 5;
+/// First pause between reconnection tries; doubles each time.
+const RECOVERY_BACKOFF: Duration = Duration::from_millis(100);
+/// Points this close to a wall are the wall when deciding whether the bin is empty, metres.
+const WALL_MARGIN_M: f32 = 0.005;
+
+/// Why the loop could not go on.
+#[derive(Debug, thiserror::Error)]
+pub enum AgentError {
+    /// The robot could not be reached or set up.
+    #[error("robot: {0}")]
+    Robot(#[from] RmiError),
+    /// The gripper could not be reached or set up.
+    #[error("gripper: {0}")]
+    Gripper(#[from] GripperError),
+    /// The planning service could not be reached.
+    #[error("planning service: {0}")]
+    Client(#[from] grasp_client::ClientError),
+    /// The experience store failed.
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
+    /// Recovery after a fault failed; the arm was left where the fault stopped it.
+    #[error("not recovered after a fault ({fault}): {detail}")]
+    Unrecovered {
+        /// The fault.
+        fault: String,
+        /// Why recovery failed.
+        detail: String,
+    },
+}
+
+/// Why the loop stopped.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StopReason {
+    /// No part left in the bin.
+    BinEmpty,
+    /// Too many failed attempts in a row.
+    Failures(u32),
+    /// `picking.max_picks` reached.
+    PickLimit,
+    /// The cameras had nothing more to give (a replay ran out) or failed.
+    Capture(String),
+}
+
+/// What the loop did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    /// Parts delivered.
+    pub picks: u32,
+    /// Attempts recorded (each executed grasp, and each plan with nothing executable).
+    pub attempts: u32,
+    /// Attempts that failed without a fault.
+    pub failures: u32,
+    /// Attempts ended by a device fault (each recovered). Faults count toward
+    /// `picking.max_failures_in_a_row` too.
+    pub faults: u32,
+    /// Plans asked for.
+    pub plans: u32,
+    /// Wall time of the whole loop, seconds.
+    pub elapsed_s: f64,
+    /// Why it stopped.
+    pub stop: StopReason,
+}
+
+impl std::fmt::Display for Summary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let per_hour = if self.elapsed_s > 0.0 {
+            f64::from(self.picks) * 3600.0 / self.elapsed_s
+        } else {
+            0.0
+        };
+        write!(
+            f,
+            "{} picks in {} attempts ({} failed, {} faults), {} plans, {:.1} s ({per_hour:.0} picks/h); stopped: {:?}",
+            self.picks,
+            self.attempts,
+            self.failures,
+            self.faults,
+            self.plans,
+            self.elapsed_s,
+            self.stop
+        )
+    }
+}
+
+/// How one attempt ended, before it is stored.
+enum Ending {
+    Delivered,
+    /// Failed; `disturbed`: the bin may have changed (plan again rather than take the next
+    /// grasp).
+    Failed {
+        cause: String,
+        disturbed: bool,
+    },
+    Fault {
+        device: &'static str,
+        message: String,
+    },
+}
+
+/// What the loop has counted so far.
+#[derive(Debug, Default)]
+struct Tally {
+    picks: u32,
+    attempts: u32,
+    failures: u32,
+    faults: u32,
+    plans: u32,
+    in_a_row: u32,
+}
+
+impl Tally {
+    /// Counts an attempt that failed (`fault`: by a device fault); `Some` when that makes too
+    /// many in a row.
+    fn failed(&mut self, fault: bool, max_in_a_row: u32) -> Option<StopReason> {
+        self.attempts += 1;
+        if fault {
+            self.faults += 1;
+        } else {
+            self.failures += 1;
+        }
+        self.in_a_row += 1;
+        (self.in_a_row >= max_in_a_row).then_some(StopReason::Failures(self.in_a_row))
+    }
+}
+
+/// One plan: what every attempt on it records, and its executable grasps by index.
+struct Plan {
+    record: NewAttempt,
+    executable: Vec<(usize, Pick)>,
+    /// The failure to record when nothing is executable.
+    failure: String,
+}
+
+/// A grasp as the loop uses it: base-frame poses.
+#[derive(Debug, Clone, Copy)]
+struct Pick {
+    grasp: Pose,
+    pregrasp: Pose,
+    lift: Pose,
+    width_m: f64,
+    open_width_m: f64,
+}
+
+/// The agent: the cell's devices, the planning client and the store.
+pub struct Agent {
+    cell: CellConfig,
+    rmi_addr: SocketAddr,
+    robot: Option<RmiDriver>,
+    gripper: Robotiq2f,
+    cameras: Cameras,
+    client: GraspClient,
+    store: Store,
+}
+
+impl Agent {
+    /// Connects to everything: the controller at `rmi_addr` (initialized, frames set), the
+    /// gripper at `gripper_addr` (activated), the planning service, and the store.
+    pub async fn connect(
+        cell: CellConfig,
+        rmi_addr: SocketAddr,
+        gripper_addr: SocketAddr,
+        cameras: Cameras,
+    ) -> Result<Self, AgentError> {
+        let store = Store::open(&cell.store.path)?;
+        let timeout = Duration::from_secs_f64(cell.robot.command_timeout_s);
+        let client = GraspClient::connect(&ClientConfig {
+            endpoints: cell.server.endpoints.clone(),
+            connect_timeout: Duration::from_secs_f64(cell.server.connect_timeout_s),
+            deadline: Duration::from_secs_f64(cell.server.plan_deadline_s),
+            ..ClientConfig::default()
+        })
+        .await?;
+        let mut gripper = Robotiq2f::connect(
+            Robotiq2fConfig {
+                addr: gripper_addr,
+                unit_id: cell.gripper.unit_id,
+                registers: RegisterMap::TCP,
+                model: cell.gripper.driver.model(),
+            },
+            timeout,
+        )
+        .await?;
+        gripper
+            .activate(Duration::from_secs_f64(cell.gripper.timeout_s))
+            .await?;
+        let robot = open_session(&cell, rmi_addr).await?;
+        Ok(Self {
+            cell,
+            rmi_addr,
+            robot: Some(robot),
+            gripper,
+            cameras,
+            client,
+            store,
+        })
+    }
+
+    /// The experience store.
+    #[must_use]
+    pub fn store(&self) -> &Store {
+        &self.store
+    }
+
+    /// Picks until the bin is empty or the loop has to stop; prints a line per attempt.
+    pub async fn run(&mut self) -> Result<Summary, AgentError> {
+        let started = Instant::now();
+        let mut tally = Tally::default();
+        if let Err(fault) = self.park().await {
+            self.recover(&fault).await?;
+        }
+        let stop = loop {
+            // Capture.
+            let cloud = match self.cameras.capture() {
+                Ok(cloud) => cloud,
+                Err(e) => break StopReason::Capture(e.to_string()),
+            };
+            if self.bin_is_empty(&cloud) {
+                break StopReason::BinEmpty;
+            }
+            // Plan.
+            tally.plans += 1;
+            let plan = self.plan(&cloud, u64::from(tally.plans)).await;
+            // Pick, best executable grasp first; then capture again.
+            if let Some(stop) = self.pick_from(&plan, &mut tally).await? {
+                break stop;
+            }
+        };
+        // Park; a fault here is recovered like any other (which parks again).
+        if let Err(fault) = self.park().await {
+            self.recover(&fault).await?;
+        }
+        let summary = Summary {
+            picks: tally.picks,
+            attempts: tally.attempts,
+            failures: tally.failures,
+            faults: tally.faults,
+            plans: tally.plans,
+            elapsed_s: started.elapsed().as_secs_f64(),
+            stop,
+        };
+        println!("summary: {summary}");
+        Ok(summary)
+    }
+
+    /// Plans on `cloud` with `seed`.
+    async fn plan(&self, cloud: &PointCloud, seed: u64) -> Plan {
+        let request = self.request(cloud, seed);
+        let start = Instant::now();
+        let planned = self.client.plan(request.clone()).await;
+        let plan_s = start.elapsed().as_secs_f64();
+        let (grasps, picks, failure) = match planned {
+            Ok(reply) => {
+                let picks: Vec<Option<Pick>> =
+                    reply.grasps.iter().map(|g| self.pick_of(g)).collect();
+                let failure = format!("no executable grasp among {} planned", picks.len());
+                (grasps_json(&reply.grasps), picks, failure)
+            }
+            Err(e) => (json!([]), Vec::new(), format!("planning failed: {e}")),
+        };
+        let executable = picks
+            .into_iter()
+            .enumerate()
+            .filter_map(|(k, p)| p.filter(|p| self.reachable(p)).map(|p| (k, p)))
+            .collect();
+        Plan {
+            record: NewAttempt {
+                cloud_hash: cloud_hash(cloud),
+                cloud_points: cloud.len(),
+                request: self.request_json(&request),
+                grasps,
+                executed: None,
+                plan_s,
+            },
+            executable,
+            failure,
+        }
+    }
+
+    /// Tries the plan's executable grasps in order until one delivers, one disturbs the bin,
+    /// or a fault; `Some` when the loop must stop.
+    async fn pick_from(
+        &mut self,
+        plan: &Plan,
+        tally: &mut Tally,
+    ) -> Result<Option<StopReason>, AgentError> {
+        let limits = self.cell.picking;
+        if plan.executable.is_empty() {
+            let id = self.store.begin(&plan.record)?;
+            self.store
+                .finish(id, Outcome::Failed, Some(&plan.failure), 0.0, &json!([]))?;
+            println!("attempt {id}: failed: {}", plan.failure);
+            return Ok(tally.failed(false, limits.max_failures_in_a_row));
+        }
+        for (k, pick) in &plan.executable {
+            // Recorded before the arm moves.
+            let id = self.store.begin(&NewAttempt {
+                executed: Some(*k),
+                ..plan.record.clone()
+            })?;
+            let start = Instant::now();
+            let ending = self.execute(pick).await;
+            let execute_s = start.elapsed().as_secs_f64();
+            match ending {
+                Ending::Delivered => {
+                    self.store
+                        .finish(id, Outcome::Success, None, execute_s, &json!([]))?;
+                    tally.attempts += 1;
+                    tally.picks += 1;
+                    tally.in_a_row = 0;
+                    println!(
+                        "attempt {id}: pick {} delivered (grasp {} of the plan, plan {:.2} s, pick {execute_s:.2} s)",
+                        tally.picks,
+                        k + 1,
+                        plan.record.plan_s
+                    );
+                    let limit = limits.max_picks > 0 && tally.picks >= limits.max_picks;
+                    return Ok(limit.then_some(StopReason::PickLimit));
+                }
+                Ending::Failed { cause, disturbed } => {
+                    self.store
+                        .finish(id, Outcome::Failed, Some(&cause), execute_s, &json!([]))?;
+                    println!("attempt {id}: failed (grasp {}): {cause}", k + 1);
+                    if let Some(stop) = tally.failed(false, limits.max_failures_in_a_row) {
+                        return Ok(Some(stop));
+                    }
+                    if disturbed {
+                        return Ok(None);
+                    }
+                }
+                Ending::Fault { device, message } => {
+                    let cause = format!("{device} fault: {message}");
+                    let faults = json!([{ "device": device, "message": message }]);
+                    self.store
+                        .finish(id, Outcome::Fault, Some(&cause), execute_s, &faults)?;
+                    let stop = tally.failed(true, limits.max_failures_in_a_row);
+                    println!("attempt {id}: {cause}; recovering");
+                    self.recover(&cause).await?;
+                    return Ok(stop);
+                }
+            }
+        }
+        Ok(None)
+    }
+
+    /// Ends the sessions: the controller's (`FRC_Abort`, `FRC_Disconnect`).
+    pub async fn close(mut self) -> Result<(), AgentError> {
+        if let Some(robot) = self.robot.take() {
+            robot.close(self.command_timeout()).await?;
+        }
+        Ok(())
+    }
+
+    fn command_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.cell.robot.command_timeout_s)
+    }
+
+    fn motion_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.cell.robot.motion_timeout_s)
+    }
+
+    fn jaw_timeout(&self) -> Duration {
+        Duration::from_secs_f64(self.cell.gripper.timeout_s)
+    }
+
+    /// Whether fewer than `picking.empty_below_points` points lie inside the bin above its
+    /// floor (away from its walls).
+    fn bin_is_empty(&self, cloud: &PointCloud) -> bool {
+        let b = &self.cell.bin;
+        let lo = [
+            b.inner_min_m[0] as f32 + WALL_MARGIN_M,
+            b.inner_min_m[1] as f32 + WALL_MARGIN_M,
+            (b.inner_min_m[2] + self.cell.picking.floor_margin_m) as f32,
+        ];
+        let hi = [
+            b.inner_max_m[0] as f32 - WALL_MARGIN_M,
+            b.inner_max_m[1] as f32 - WALL_MARGIN_M,
+            b.inner_max_m[2] as f32 + 0.1,
+        ];
+        let inside = cloud
+            .points()
+            .iter()
+            .filter(|p| (0..3).all(|i| p[i] > lo[i] && p[i] < hi[i]))
+            .count();
+        inside < self.cell.picking.empty_below_points
+    }
+
+    /// The plan request for `cloud` (base frame), with `seed`.
+    fn request(&self, cloud: &PointCloud, seed: u64) -> v1::PlanGraspsRequest {
+        let g = &self.cell.gripper;
+        let gripper = match (&g.catalogue, &g.file) {
+            (Some(name), _) => v1::GripperRef {
+                source: Some(v1::gripper_ref::Source::Name(name.clone())),
+            },
+            (None, file) => {
+                // Validated at load: the file parses.
+                let spec = file
+                    .as_deref()
+                    .and_then(|p| std::fs::read_to_string(p).ok())
+                    .and_then(|t| toml::from_str::<grasp_planner::GripperSpec>(&t).ok());
+                v1::GripperRef {
+                    source: spec.map(|s| {
+                        v1::gripper_ref::Source::Spec(grasp_proto::convert::to_gripper_spec(&s))
+                    }),
+                }
+            }
+        };
+        let b = &self.cell.bin;
+        let v = |a: [f64; 3]| {
+            Some(v1::Vec3 {
+                x: a[0],
+                y: a[1],
+                z: a[2],
+            })
+        };
+        v1::PlanGraspsRequest {
+            cloud: Some(grasp_proto::convert::encode_cloud(cloud, "base")),
+            gripper: Some(gripper),
+            max_grasps: self.cell.server.max_grasps,
+            max_isf_runs: self.cell.server.max_isf_runs,
+            seed,
+            bin: Some(v1::BinSpec {
+                inner_min_m: v(b.inner_min_m),
+                inner_max_m: v(b.inner_max_m),
+                wall_thickness_m: b.wall_thickness_m,
+            }),
+            robot: Some(v1::RobotModel {
+                kind: v1::RobotKind::FanucLrMate200id7l.into(),
+                scene_from_base: Some(grasp_proto::convert::to_pose(&Pose::identity())),
+                flange_from_tool: Some(grasp_proto::convert::to_pose(
+                    &self.cell.robot.flange_from_tool.pose(),
+                )),
+            }),
+            clearance_m: self.cell.server.clearance_m,
+            ..Default::default()
+        }
+    }
+
+    /// The request as stored: everything but the cloud.
+    fn request_json(&self, request: &v1::PlanGraspsRequest) -> Value {
+        json!({
+            "gripper": self.cell.gripper.catalogue.clone().map_or_else(
+                || json!({ "file": self.cell.gripper.file }),
+                |name| json!({ "name": name }),
+            ),
+            "frame_id": "base",
+            "max_grasps": request.max_grasps,
+            "max_isf_runs": request.max_isf_runs,
+            "seed": request.seed,
+            "clearance_m": request.clearance_m,
+            "deadline_s": self.cell.server.plan_deadline_s,
+            "bin": self.cell.bin,
+            "robot": {
+                "kind": self.cell.robot.kind,
+                "flange_from_tool": self.cell.robot.flange_from_tool,
+            },
+        })
+    }
+
+    /// A wire grasp as base-frame poses; `None` when a pose does not decode.
+    fn pick_of(&self, g: &v1::Grasp) -> Option<Pick> {
+        let grasp =
+            grasp_proto::convert::pose("scene_from_tool", g.scene_from_tool.as_ref()?).ok()?;
+        let pregrasp = grasp_proto::convert::pose("pregrasp", g.pregrasp.as_ref()?).ok()?;
+        let lift = nalgebra::Translation3::new(0.0, 0.0, self.cell.robot.lift_m) * grasp;
+        let open_width_m = if g.open_width_m > g.width_m {
+            g.open_width_m
+        } else {
+            g.width_m + 0.01
+        };
+        Some(Pick {
+            grasp,
+            pregrasp,
+            lift,
+            width_m: g.width_m,
+            open_width_m: open_width_m.min(self.gripper.max_width_m()),
+        })
+    }
+
+    /// Whether the arm reaches the pick's pre-grasp, grasp and lift poses.
+    fn reachable(&self, pick: &Pick) -> bool {
+        let model = self.cell.robot_model();
+        [pick.pregrasp, pick.grasp, pick.lift]
+            .iter()
+            .all(|p| !model.inverse(p).is_empty())
+    }
+
+    /// `base_from_tool` in the controller's user frame.
+    fn uframe_from(&self, base_from_tool: &Pose) -> Pose {
+        self.cell.robot.base_from_uframe.pose().inverse() * base_from_tool
+    }
+
+    /// One pick, from wherever the arm is to home again.
+    async fn execute(&mut self, pick: &Pick) -> Ending {
+        match self.pick_steps(pick).await {
+            Ok(ending) => ending,
+            Err(fault) => fault,
+        }
+    }
+
+    async fn pick_steps(&mut self, pick: &Pick) -> Result<Ending, Ending> {
+        let r = self.cell.robot.clone();
+        let (speed_m_s, force_n) = (self.cell.gripper.speed_m_s, self.cell.gripper.force_n);
+        let jaw = move |width_m: f64| JawMove {
+            width_m,
+            speed_m_s,
+            force_n,
+        };
+        // Pre-grasp, open, approach, close.
+        self.move_to(Motion::Joint {
+            uframe_from_tool: self.uframe_from(&pick.pregrasp),
+            speed_percent: r.transit_speed_percent,
+        })
+        .await?;
+        self.jaws(jaw(pick.open_width_m)).await?;
+        let approach = |to: &Pose, agent: &Self| Motion::Linear {
+            uframe_from_tool: agent.uframe_from(to),
+            speed_m_s: r.approach_speed_m_s,
+        };
+        self.move_to(approach(&pick.grasp, self)).await?;
+        let closed = self.jaws(jaw(0.0)).await?;
+        // Check object detection: nothing held → retreat and try the next grasp.
+        if !closed.holds_object() {
+            self.jaws(jaw(pick.open_width_m)).await?;
+            self.move_to(approach(&pick.pregrasp, self)).await?;
+            return Ok(Ending::Failed {
+                cause: format!(
+                    "the gripper detected no object (closed to {:.1} mm, planned {:.1} mm)",
+                    closed.width_m * 1e3,
+                    pick.width_m * 1e3
+                ),
+                disturbed: false,
+            });
+        }
+        // Lift, verify.
+        self.move_to(Motion::Linear {
+            uframe_from_tool: self.uframe_from(&pick.lift),
+            speed_m_s: r.lift_speed_m_s,
+        })
+        .await?;
+        let held = self.jaw_state().await?;
+        if !held.holds_object() {
+            self.jaws(jaw(pick.open_width_m)).await?;
+            self.park().await.map_err(|m| fault("robot", m))?;
+            return Ok(Ending::Failed {
+                cause: "the part was lost on the lift".into(),
+                disturbed: true,
+            });
+        }
+        // Drop pose, release, home.
+        self.move_to(Motion::Joint {
+            uframe_from_tool: self.uframe_from(&r.drop_pose.pose()),
+            speed_percent: r.transit_speed_percent,
+        })
+        .await?;
+        let at_drop = self.jaw_state().await?;
+        self.jaws(jaw(self.gripper.max_width_m())).await?;
+        self.park().await.map_err(|m| fault("robot", m))?;
+        if !at_drop.holds_object() {
+            return Ok(Ending::Failed {
+                cause: "the part was lost on the way to the drop pose".into(),
+                disturbed: true,
+            });
+        }
+        Ok(Ending::Delivered)
+    }
+
+    async fn move_to(&mut self, motion: Motion) -> Result<(), Ending> {
+        let timeout = self.motion_timeout();
+        let robot = self
+            .robot
+            .as_mut()
+            .ok_or_else(|| fault("robot", "no RMI session".into()))?;
+        robot
+            .move_to(&motion, timeout)
+            .await
+            .map_err(|e| fault("robot", e.to_string()))
+    }
+
+    async fn jaws(&mut self, jaw_move: JawMove) -> Result<crate::gripper::GripperState, Ending> {
+        let timeout = self.jaw_timeout();
+        self.gripper
+            .move_jaws(jaw_move, timeout)
+            .await
+            .map_err(|e| fault("gripper", e.to_string()))
+    }
+
+    async fn jaw_state(&mut self) -> Result<crate::gripper::GripperState, Ending> {
+        let timeout = self.jaw_timeout();
+        self.gripper
+            .state(timeout)
+            .await
+            .map_err(|e| fault("gripper", e.to_string()))
+    }
+
+    /// Home, by joints.
+    async fn park(&mut self) -> Result<(), String> {
+        let motion = Motion::Joints {
+            joints: self.cell.home_joints(),
+            speed_percent: self.cell.robot.transit_speed_percent,
+        };
+        let timeout = self.motion_timeout();
+        let robot = self.robot.as_mut().ok_or("no RMI session")?;
+        robot
+            .move_to(&motion, timeout)
+            .await
+            .map_err(|e| e.to_string())
+    }
+
+    /// After a fault: the controller recovered (or a new session), the gripper re-activated
+    /// if it faulted, the arm home and the jaw open. Fails, leaving everything still, when
+    /// any step does.
+    async fn recover(&mut self, fault: &str) -> Result<(), AgentError> {
+        let unrecovered = |detail: String| AgentError::Unrecovered {
+            fault: fault.to_owned(),
+            detail,
+        };
+        let timeout = self.command_timeout();
+        let recovered = match self.robot.as_mut() {
+            Some(robot) => robot.recover(timeout).await.is_ok(),
+            None => false,
+        };
+        if !recovered {
+            self.robot = None;
+            let mut backoff = RECOVERY_BACKOFF;
+            let mut last = String::new();
+            for _ in 0..RECOVERY_TRIES {
+                match open_session(&self.cell, self.rmi_addr).await {
+                    Ok(robot) => {
+                        self.robot = Some(robot);
+                        break;
+                    }
+                    Err(e) => last = e.to_string(),
+                }
+                tokio::time::sleep(backoff).await;
+                backoff *= 2;
+            }
+            if self.robot.is_none() {
+                return Err(unrecovered(format!(
+                    "reconnecting to the controller: {last}"
+                )));
+            }
+        }
+        let jaw_timeout = self.jaw_timeout();
+        let state = self.gripper.state(jaw_timeout).await;
+        if state.is_err() || state.as_ref().is_ok_and(|s| !s.active || s.fault != 0) {
+            self.gripper
+                .activate(jaw_timeout)
+                .await
+                .map_err(|e| unrecovered(format!("re-activating the gripper: {e}")))?;
+        }
+        self.park()
+            .await
+            .map_err(|e| unrecovered(format!("re-homing: {e}")))?;
+        let open = self.gripper.max_width_m();
+        self.gripper
+            .move_jaws(
+                JawMove {
+                    width_m: open,
+                    speed_m_s: self.cell.gripper.speed_m_s,
+                    force_n: self.cell.gripper.force_n,
+                },
+                jaw_timeout,
+            )
+            .await
+            .map_err(|e| unrecovered(format!("opening the gripper: {e}")))?;
+        println!("recovered: robot re-homed, jaw open");
+        Ok(())
+    }
+}
+
+fn fault(device: &'static str, message: String) -> Ending {
+    Ending::Fault { device, message }
+}
+
+/// A new RMI session: connect, initialize (recovering an alarm left from before), frames.
+async fn open_session(cell: &CellConfig, rmi_addr: SocketAddr) -> Result<RmiDriver, RmiError> {
+    let timeout = Duration::from_secs_f64(cell.robot.command_timeout_s);
+    let mut robot = RmiDriver::connect(rmi_addr, timeout).await?;
+    if let Err(e) = robot.initialize(timeout).await {
+        match e {
+            RmiError::Rejected { .. } => {
+                robot.recover(timeout).await?;
+            }
+            other => return Err(other),
+        }
+    }
+    robot
+        .set_uframe_utool(cell.robot.uframe_number, cell.robot.utool_number, timeout)
+        .await?;
+    Ok(robot)
+}
+
+/// The grasps as stored: ranks, base-frame poses, widths and scores.
+fn grasps_json(grasps: &[v1::Grasp]) -> Value {
+    let pose = |p: Option<&v1::Pose>| {
+        p.and_then(|p| grasp_proto::convert::pose("pose", p).ok())
+            .map(|p| {
+                serde_json::to_value(crate::cell::PoseConfig::from_pose(&p)).unwrap_or(Value::Null)
+            })
+    };
+    Value::Array(
+        grasps
+            .iter()
+            .map(|g| {
+                json!({
+                    "rank": g.rank,
+                    "base_from_tool": pose(g.scene_from_tool.as_ref()),
+                    "pregrasp": pose(g.pregrasp.as_ref()),
+                    "width_m": g.width_m,
+                    "open_width_m": g.open_width_m,
+                    "score": g.score,
+                    "fitting_error": g.fitting_error,
+                })
+            })
+            .collect(),
+    )
+}

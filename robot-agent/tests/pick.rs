@@ -1,0 +1,201 @@
+//! The pick loop end to end: the real planning server in this process, the simulated cell's
+//! RMI and Modbus simulators on 127.0.0.1 driven through the real drivers, the physics cell
+//! behind them, and the experience store on disk.
+//!
+//! - A light bin is cleared: every part leaves the cell through a pick.
+//! - The RMI connection dropped mid-pick: the agent recovers, re-homes, scans and plans
+//!   again, and the store holds every attempt exactly once.
+//! - A tool mounted 3 cm shorter than described: the gripper detects no object, the attempt
+//!   is recorded as failed and the plan's next grasp is tried.
+
+#![allow(
+    clippy::unwrap_used,
+    reason = "test fixtures: a failed unwrap is a failed test"
+)]
+
+use std::collections::BTreeSet;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use grasp_agent::camera::Cameras;
+use grasp_agent::cell::CellConfig;
+use grasp_agent::pick::{Agent, StopReason, Summary};
+use grasp_agent::sim_cell::SimulatedCell;
+use grasp_agent::store::{Attempt, Outcome};
+use grasp_sim::Preset;
+
+/// The planning server in this process; stops when dropped.
+struct Server {
+    addr: SocketAddr,
+    _stop: tokio::sync::oneshot::Sender<()>,
+}
+
+async fn start_server() -> Server {
+    let (bound_tx, bound_rx) = tokio::sync::oneshot::channel();
+    let (stop, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let config = grasp_server::Config {
+        listen: "127.0.0.1:0".parse().unwrap(),
+        metrics_listen: "127.0.0.1:0".parse().unwrap(),
+        max_plan_time_s: 30.0,
+        ..grasp_server::Config::default()
+    };
+    tokio::spawn(grasp_server::run(
+        config,
+        move |b| {
+            let _ = bound_tx.send(b);
+        },
+        async move {
+            let _ = stop_rx.await;
+        },
+    ));
+    Server {
+        addr: bound_rx.await.unwrap().grpc,
+        _stop: stop,
+    }
+}
+
+/// A store file of this test's own.
+fn store_path(name: &str) -> PathBuf {
+    let path = std::env::temp_dir().join(format!(
+        "grasp-agent-pick-{}-{name}.sqlite",
+        std::process::id()
+    ));
+    for suffix in ["", "-wal", "-shm"] {
+        let _ = std::fs::remove_file(format!("{}{suffix}", path.display()));
+    }
+    path
+}
+
+/// The example sim cell, planned by `server`, with its simulators' motions instantaneous.
+fn sim_cell(server: &Server, name: &str, preset: Preset, seed: u64) -> CellConfig {
+    let mut cell: CellConfig = toml::from_str(include_str!("../examples/sim-cell.toml")).unwrap();
+    cell.server.endpoints = vec![format!("http://{}", server.addr)];
+    cell.server.plan_deadline_s = 30.0;
+    cell.store.path = store_path(name);
+    let sim = cell.sim.as_mut().unwrap();
+    sim.preset = preset;
+    sim.seed = seed;
+    sim.time_scale = 0.0;
+    cell
+}
+
+/// Runs the agent on `cell`'s simulated cell: the summary, the stored attempts, and how many
+/// parts are left in the cell.
+async fn run(cell: CellConfig) -> (Summary, Vec<Attempt>, usize, usize) {
+    cell.validate().unwrap();
+    let sim = SimulatedCell::start(&cell, cell.sim.as_ref().unwrap())
+        .await
+        .unwrap();
+    let parts = sim.physics.lock().parts_left();
+    assert!(parts > 0, "the bin starts empty");
+    let cameras = Cameras::Sim(sim.physics.clone());
+    let mut agent = Agent::connect(cell, sim.rmi_addr(), sim.gripper_addr(), cameras)
+        .await
+        .unwrap();
+    let summary = agent.run().await.unwrap();
+    let attempts = agent.store().attempts().unwrap();
+    agent.close().await.unwrap();
+    let left = sim.physics.lock().parts_left();
+    (summary, attempts, parts, left)
+}
+
+/// Every attempt is stored once, completed, in order.
+fn check_stored_once(summary: &Summary, attempts: &[Attempt]) {
+    assert!(!attempts.is_empty());
+    assert_eq!(attempts.len(), summary.attempts as usize, "{summary}");
+    let ids: BTreeSet<i64> = attempts.iter().map(|a| a.id).collect();
+    assert_eq!(ids.len(), attempts.len(), "an attempt is stored twice");
+    for a in attempts {
+        assert_ne!(
+            a.outcome,
+            Outcome::Started,
+            "attempt {} never completed",
+            a.id
+        );
+        assert!(a.finished_unix_s.is_some_and(|f| f >= a.started_unix_s));
+        assert_eq!(a.cloud_hash.len(), 16);
+        assert!(a.cloud_points > 0);
+    }
+    let delivered = attempts
+        .iter()
+        .filter(|a| a.outcome == Outcome::Success)
+        .count();
+    assert_eq!(delivered, summary.picks as usize);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_light_bin_is_cleared_through_the_server_and_the_simulators() {
+    let server = start_server().await;
+    let cell = sim_cell(&server, "light", Preset::Light, 3);
+    let (summary, attempts, parts, left) = run(cell).await;
+    check_stored_once(&summary, &attempts);
+    assert_eq!(summary.stop, StopReason::BinEmpty, "{summary}");
+    assert_eq!(left, 0, "{summary}");
+    assert_eq!(summary.picks as usize, parts, "{summary}");
+    for a in attempts.iter().filter(|a| a.outcome == Outcome::Success) {
+        assert!(a.executed.is_some());
+        assert!(a.grasps.as_array().is_some_and(|g| !g.is_empty()));
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_dropped_rmi_connection_mid_pick_is_recovered_and_replanned() {
+    let server = start_server().await;
+    let mut cell = sim_cell(&server, "drop", Preset::Single, 4);
+    // The session's instructions: home, the pre-grasp, then the approach, which is cut off.
+    cell.sim
+        .as_mut()
+        .unwrap()
+        .rmi_faults
+        .drop_after_instructions = Some(3);
+    let (summary, attempts, _, left) = run(cell).await;
+    check_stored_once(&summary, &attempts);
+    assert_eq!(summary.faults, 1, "{summary}");
+    assert_eq!(attempts[0].outcome, Outcome::Fault);
+    assert!(
+        attempts[0]
+            .cause
+            .as_deref()
+            .is_some_and(|c| c.starts_with("robot fault")),
+        "{:?}",
+        attempts[0].cause
+    );
+    assert_eq!(attempts[0].faults.as_array().map(Vec::len), Some(1));
+    // Re-planned: a later attempt comes from another plan, and the part was delivered.
+    assert!(summary.plans >= 2, "{summary}");
+    let seeds: BTreeSet<u64> = attempts
+        .iter()
+        .filter_map(|a| a.request["seed"].as_u64())
+        .collect();
+    assert!(seeds.len() >= 2, "{seeds:?}");
+    assert_eq!(summary.picks, 1, "{summary}");
+    assert_eq!(left, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn no_object_detected_fails_the_attempt_and_the_next_grasp_is_tried() {
+    let server = start_server().await;
+    let mut cell = sim_cell(&server, "miss", Preset::Single, 4);
+    cell.picking.max_failures_in_a_row = 2;
+    // The fingers as mounted end 3 cm short of the described TCP: they close above the part.
+    cell.sim.as_mut().unwrap().tool_error_m = [0.0, 0.0, -0.03];
+    let (summary, attempts, parts, left) = run(cell).await;
+    check_stored_once(&summary, &attempts);
+    assert_eq!(summary.stop, StopReason::Failures(2), "{summary}");
+    assert_eq!(summary.picks, 0);
+    assert_eq!(left, parts, "a missed grasp took a part out");
+    assert_eq!(attempts.len(), 2);
+    for a in &attempts {
+        assert_eq!(a.outcome, Outcome::Failed);
+        assert!(
+            a.cause.as_deref().is_some_and(|c| c.contains("no object")),
+            "{:?}",
+            a.cause
+        );
+    }
+    // The second attempt is the same plan's next grasp.
+    assert_eq!(attempts[0].cloud_hash, attempts[1].cloud_hash);
+    assert_eq!(attempts[0].request["seed"], attempts[1].request["seed"]);
+    assert_eq!(attempts[0].executed, Some(0));
+    assert!(attempts[1].executed > attempts[0].executed);
+}
