@@ -3,8 +3,8 @@
 //! behind them, and the experience store on disk.
 //!
 //! - A light bin is cleared: every part leaves the cell through a pick.
-//! - The RMI connection dropped mid-pick: the agent recovers, re-homes, scans and plans
-//!   again, and the store holds every attempt exactly once.
+//! - The RMI connection dropped mid-pick, or an alarm mid-motion: the agent recovers,
+//!   re-homes, scans and plans again, and the store holds every attempt exactly once.
 //! - A tool mounted 3 cm shorter than described: the gripper detects no object, the attempt
 //!   is recorded as failed and the plan's next grasp is tried.
 
@@ -20,6 +20,7 @@ use std::path::PathBuf;
 use grasp_agent::camera::Cameras;
 use grasp_agent::cell::CellConfig;
 use grasp_agent::pick::{Agent, StopReason, Summary};
+use grasp_agent::rmi::sim::Faults;
 use grasp_agent::sim_cell::SimulatedCell;
 use grasp_agent::store::{Attempt, Outcome};
 use grasp_sim::Preset;
@@ -138,16 +139,15 @@ async fn a_light_bin_is_cleared_through_the_server_and_the_simulators() {
     }
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn a_dropped_rmi_connection_mid_pick_is_recovered_and_replanned() {
+/// A single part picked through one injected RMI fault: the fault is recorded, recovered,
+/// and the part delivered from a new plan.
+async fn check_recovered(name: &str, faults: Faults) {
     let server = start_server().await;
-    let mut cell = sim_cell(&server, "drop", Preset::Single, 4);
-    // The session's instructions: home, the pre-grasp, then the approach, which is cut off.
-    cell.sim
-        .as_mut()
-        .unwrap()
-        .rmi_faults
-        .drop_after_instructions = Some(3);
+    let mut cell = sim_cell(&server, name, Preset::Single, 4);
+    let sim = cell.sim.as_mut().unwrap();
+    sim.rmi_faults = faults;
+    // Motions take time (50 times faster than real), so that one has a middle.
+    sim.time_scale = 0.02;
     let (summary, attempts, _, left) = run(cell).await;
     check_stored_once(&summary, &attempts);
     assert_eq!(summary.faults, 1, "{summary}");
@@ -170,6 +170,26 @@ async fn a_dropped_rmi_connection_mid_pick_is_recovered_and_replanned() {
     assert!(seeds.len() >= 2, "{seeds:?}");
     assert_eq!(summary.picks, 1, "{summary}");
     assert_eq!(left, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_dropped_rmi_connection_mid_pick_is_recovered_and_replanned() {
+    // The session's instructions: home, the pre-grasp, then the approach, which is cut off.
+    let faults = Faults {
+        drop_after_instructions: Some(3),
+        ..Faults::default()
+    };
+    check_recovered("drop", faults).await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_alarm_mid_motion_is_reset_and_replanned() {
+    // Halfway down the approach (sequence ID 3), a collision alarm stops the arm.
+    let faults = Faults {
+        alarm_during_sequence_id: Some(3),
+        ..Faults::default()
+    };
+    check_recovered("alarm", faults).await;
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
