@@ -5,7 +5,8 @@
 //! held, drop pose (joint motion), release, home. A grasp that closes on nothing is retreated
 //! from and the next grasp of the same plan is tried; a part lost on the lift disturbed the
 //! bin, so the cell is scanned and planned again. The loop stops when the bin is empty, after
-//! `picking.max_failures_in_a_row` failed attempts in a row, or after `picking.max_picks`.
+//! `picking.max_failures_in_a_row` failed attempts in a row, after `picking.max_picks`, or
+//! when asked to ([`Agent::stop_flag`]) once the pick under way is done.
 //!
 //! Faults: an RMI error (the connection dropped, an alarm) or a gripper error mid-pick ends
 //! the attempt as a fault; the agent recovers (reset and continue, or abort and initialize, or
@@ -17,6 +18,8 @@
 //! XYZWPR only in the driver.
 
 use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use grasp_client::{ClientConfig, GraspClient};
@@ -56,6 +59,9 @@ pub enum AgentError {
     /// The experience store failed.
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
+    /// The cameras failed.
+    #[error(transparent)]
+    Capture(#[from] crate::camera::CaptureError),
     /// Recovery after a fault failed; the arm was left where the fault stopped it.
     #[error("not recovered after a fault ({fault}): {detail}")]
     Unrecovered {
@@ -77,6 +83,9 @@ pub enum StopReason {
     PickLimit,
     /// The cameras had nothing more to give (a replay ran out) or failed.
     Capture(String),
+    /// Asked to stop ([`Agent::stop_flag`], SIGTERM in the binary): the pick under way was
+    /// finished and the arm parked.
+    Requested,
 }
 
 /// What the loop did.
@@ -188,6 +197,7 @@ pub struct Agent {
     cameras: Cameras,
     client: GraspClient,
     store: Store,
+    stop: Arc<AtomicBool>,
 }
 
 impl Agent {
@@ -201,13 +211,7 @@ impl Agent {
     ) -> Result<Self, AgentError> {
         let store = Store::open(&cell.store.path)?;
         let timeout = Duration::from_secs_f64(cell.robot.command_timeout_s);
-        let client = GraspClient::connect(&ClientConfig {
-            endpoints: cell.server.endpoints.clone(),
-            connect_timeout: Duration::from_secs_f64(cell.server.connect_timeout_s),
-            deadline: Duration::from_secs_f64(cell.server.plan_deadline_s),
-            ..ClientConfig::default()
-        })
-        .await?;
+        let client = connect_client(&cell).await?;
         let mut gripper = Robotiq2f::connect(
             Robotiq2fConfig {
                 addr: gripper_addr,
@@ -230,7 +234,14 @@ impl Agent {
             cameras,
             client,
             store,
+            stop: Arc::new(AtomicBool::new(false)),
         })
+    }
+
+    /// Set it to stop the loop after the pick under way (the arm is parked first).
+    #[must_use]
+    pub fn stop_flag(&self) -> Arc<AtomicBool> {
+        self.stop.clone()
     }
 
     /// The experience store.
@@ -247,17 +258,20 @@ impl Agent {
             self.recover(&fault).await?;
         }
         let stop = loop {
+            if self.stop.load(Ordering::Relaxed) {
+                break StopReason::Requested;
+            }
             // Capture.
             let cloud = match self.cameras.capture() {
                 Ok(cloud) => cloud,
                 Err(e) => break StopReason::Capture(e.to_string()),
             };
-            if self.bin_is_empty(&cloud) {
+            if bin_is_empty(&self.cell, &cloud) {
                 break StopReason::BinEmpty;
             }
             // Plan.
             tally.plans += 1;
-            let plan = self.plan(&cloud, u64::from(tally.plans)).await;
+            let plan = plan(&self.cell, &self.client, &cloud, u64::from(tally.plans)).await;
             // Pick, best executable grasp first; then capture again.
             if let Some(stop) = self.pick_from(&plan, &mut tally).await? {
                 break stop;
@@ -278,40 +292,6 @@ impl Agent {
         };
         println!("summary: {summary}");
         Ok(summary)
-    }
-
-    /// Plans on `cloud` with `seed`.
-    async fn plan(&self, cloud: &PointCloud, seed: u64) -> Plan {
-        let request = self.request(cloud, seed);
-        let start = Instant::now();
-        let planned = self.client.plan(request.clone()).await;
-        let plan_s = start.elapsed().as_secs_f64();
-        let (grasps, picks, failure) = match planned {
-            Ok(reply) => {
-                let picks: Vec<Option<Pick>> =
-                    reply.grasps.iter().map(|g| self.pick_of(g)).collect();
-                let failure = format!("no executable grasp among {} planned", picks.len());
-                (grasps_json(&reply.grasps), picks, failure)
-            }
-            Err(e) => (json!([]), Vec::new(), format!("planning failed: {e}")),
-        };
-        let executable = picks
-            .into_iter()
-            .enumerate()
-            .filter_map(|(k, p)| p.filter(|p| self.reachable(p)).map(|p| (k, p)))
-            .collect();
-        Plan {
-            record: NewAttempt {
-                cloud_hash: cloud_hash(cloud),
-                cloud_points: cloud.len(),
-                request: self.request_json(&request),
-                grasps,
-                executed: None,
-                plan_s,
-            },
-            executable,
-            failure,
-        }
     }
 
     /// Tries the plan's executable grasps in order until one delivers, one disturbs the bin,
@@ -398,128 +378,6 @@ impl Agent {
 
     fn jaw_timeout(&self) -> Duration {
         Duration::from_secs_f64(self.cell.gripper.timeout_s)
-    }
-
-    /// Whether fewer than `picking.empty_below_points` points lie inside the bin above its
-    /// floor (away from its walls).
-    fn bin_is_empty(&self, cloud: &PointCloud) -> bool {
-        let b = &self.cell.bin;
-        let lo = [
-            b.inner_min_m[0] as f32 + WALL_MARGIN_M,
-            b.inner_min_m[1] as f32 + WALL_MARGIN_M,
-            (b.inner_min_m[2] + self.cell.picking.floor_margin_m) as f32,
-        ];
-        let hi = [
-            b.inner_max_m[0] as f32 - WALL_MARGIN_M,
-            b.inner_max_m[1] as f32 - WALL_MARGIN_M,
-            b.inner_max_m[2] as f32 + 0.1,
-        ];
-        let inside = cloud
-            .points()
-            .iter()
-            .filter(|p| (0..3).all(|i| p[i] > lo[i] && p[i] < hi[i]))
-            .count();
-        inside < self.cell.picking.empty_below_points
-    }
-
-    /// The plan request for `cloud` (base frame), with `seed`.
-    fn request(&self, cloud: &PointCloud, seed: u64) -> v1::PlanGraspsRequest {
-        let g = &self.cell.gripper;
-        let gripper = match (&g.catalogue, &g.file) {
-            (Some(name), _) => v1::GripperRef {
-                source: Some(v1::gripper_ref::Source::Name(name.clone())),
-            },
-            (None, file) => {
-                // Validated at load: the file parses.
-                let spec = file
-                    .as_deref()
-                    .and_then(|p| std::fs::read_to_string(p).ok())
-                    .and_then(|t| toml::from_str::<grasp_planner::GripperSpec>(&t).ok());
-                v1::GripperRef {
-                    source: spec.map(|s| {
-                        v1::gripper_ref::Source::Spec(grasp_proto::convert::to_gripper_spec(&s))
-                    }),
-                }
-            }
-        };
-        let b = &self.cell.bin;
-        let v = |a: [f64; 3]| {
-            Some(v1::Vec3 {
-                x: a[0],
-                y: a[1],
-                z: a[2],
-            })
-        };
-        v1::PlanGraspsRequest {
-            cloud: Some(grasp_proto::convert::encode_cloud(cloud, "base")),
-            gripper: Some(gripper),
-            max_grasps: self.cell.server.max_grasps,
-            max_isf_runs: self.cell.server.max_isf_runs,
-            seed,
-            bin: Some(v1::BinSpec {
-                inner_min_m: v(b.inner_min_m),
-                inner_max_m: v(b.inner_max_m),
-                wall_thickness_m: b.wall_thickness_m,
-            }),
-            robot: Some(v1::RobotModel {
-                kind: v1::RobotKind::FanucLrMate200id7l.into(),
-                scene_from_base: Some(grasp_proto::convert::to_pose(&Pose::identity())),
-                flange_from_tool: Some(grasp_proto::convert::to_pose(
-                    &self.cell.robot.flange_from_tool.pose(),
-                )),
-            }),
-            clearance_m: self.cell.server.clearance_m,
-            ..Default::default()
-        }
-    }
-
-    /// The request as stored: everything but the cloud.
-    fn request_json(&self, request: &v1::PlanGraspsRequest) -> Value {
-        json!({
-            "gripper": self.cell.gripper.catalogue.clone().map_or_else(
-                || json!({ "file": self.cell.gripper.file }),
-                |name| json!({ "name": name }),
-            ),
-            "frame_id": "base",
-            "max_grasps": request.max_grasps,
-            "max_isf_runs": request.max_isf_runs,
-            "seed": request.seed,
-            "clearance_m": request.clearance_m,
-            "deadline_s": self.cell.server.plan_deadline_s,
-            "bin": self.cell.bin,
-            "robot": {
-                "kind": self.cell.robot.kind,
-                "flange_from_tool": self.cell.robot.flange_from_tool,
-            },
-        })
-    }
-
-    /// A wire grasp as base-frame poses; `None` when a pose does not decode.
-    fn pick_of(&self, g: &v1::Grasp) -> Option<Pick> {
-        let grasp =
-            grasp_proto::convert::pose("scene_from_tool", g.scene_from_tool.as_ref()?).ok()?;
-        let pregrasp = grasp_proto::convert::pose("pregrasp", g.pregrasp.as_ref()?).ok()?;
-        let lift = nalgebra::Translation3::new(0.0, 0.0, self.cell.robot.lift_m) * grasp;
-        let open_width_m = if g.open_width_m > g.width_m {
-            g.open_width_m
-        } else {
-            g.width_m + 0.01
-        };
-        Some(Pick {
-            grasp,
-            pregrasp,
-            lift,
-            width_m: g.width_m,
-            open_width_m: open_width_m.min(self.gripper.max_width_m()),
-        })
-    }
-
-    /// Whether the arm reaches the pick's pre-grasp, grasp and lift poses.
-    fn reachable(&self, pick: &Pick) -> bool {
-        let model = self.cell.robot_model();
-        [pick.pregrasp, pick.grasp, pick.lift]
-            .iter()
-            .all(|p| !model.inverse(p).is_empty())
     }
 
     /// `base_from_tool` in the controller's user frame.
@@ -704,6 +562,214 @@ impl Agent {
         println!("recovered: robot re-homed, jaw open");
         Ok(())
     }
+}
+
+/// What a dry run found on one capture.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DryRun {
+    /// Points captured.
+    pub points: usize,
+    /// Whether the bin looked empty (then nothing was planned).
+    pub bin_empty: bool,
+    /// Grasps the server returned.
+    pub planned: usize,
+    /// Their indices (best first) that the arm reaches: pre-grasp, grasp and lift.
+    pub executable: Vec<usize>,
+    /// Planning time, seconds.
+    pub plan_s: f64,
+    /// Why nothing is executable, when so.
+    pub failure: Option<String>,
+}
+
+/// Captures once, plans, and checks which grasps the arm reaches, without connecting to the
+/// robot or the gripper: nothing moves.
+pub async fn dry_run(cell: &CellConfig, cameras: &mut Cameras) -> Result<DryRun, AgentError> {
+    let client = connect_client(cell).await?;
+    let cloud = cameras.capture()?;
+    if bin_is_empty(cell, &cloud) {
+        return Ok(DryRun {
+            points: cloud.len(),
+            bin_empty: true,
+            planned: 0,
+            executable: Vec::new(),
+            plan_s: 0.0,
+            failure: None,
+        });
+    }
+    let plan = plan(cell, &client, &cloud, 1).await;
+    let executable: Vec<usize> = plan.executable.iter().map(|(k, _)| *k).collect();
+    Ok(DryRun {
+        points: cloud.len(),
+        bin_empty: false,
+        planned: plan.record.grasps.as_array().map_or(0, Vec::len),
+        failure: executable.is_empty().then_some(plan.failure),
+        executable,
+        plan_s: plan.record.plan_s,
+    })
+}
+
+async fn connect_client(cell: &CellConfig) -> Result<GraspClient, AgentError> {
+    Ok(GraspClient::connect(&ClientConfig {
+        endpoints: cell.server.endpoints.clone(),
+        connect_timeout: Duration::from_secs_f64(cell.server.connect_timeout_s),
+        deadline: Duration::from_secs_f64(cell.server.plan_deadline_s),
+        ..ClientConfig::default()
+    })
+    .await?)
+}
+
+/// Whether fewer than `picking.empty_below_points` points lie inside the bin above its
+/// floor (away from its walls).
+fn bin_is_empty(cell: &CellConfig, cloud: &PointCloud) -> bool {
+    let b = &cell.bin;
+    let lo = [
+        b.inner_min_m[0] as f32 + WALL_MARGIN_M,
+        b.inner_min_m[1] as f32 + WALL_MARGIN_M,
+        (b.inner_min_m[2] + cell.picking.floor_margin_m) as f32,
+    ];
+    let hi = [
+        b.inner_max_m[0] as f32 - WALL_MARGIN_M,
+        b.inner_max_m[1] as f32 - WALL_MARGIN_M,
+        b.inner_max_m[2] as f32 + 0.1,
+    ];
+    let inside = cloud
+        .points()
+        .iter()
+        .filter(|p| (0..3).all(|i| p[i] > lo[i] && p[i] < hi[i]))
+        .count();
+    inside < cell.picking.empty_below_points
+}
+
+/// Plans on `cloud` (base frame) with `seed`, and checks which grasps the arm reaches.
+async fn plan(cell: &CellConfig, client: &GraspClient, cloud: &PointCloud, seed: u64) -> Plan {
+    let request = request(cell, cloud, seed);
+    let start = Instant::now();
+    let planned = client.plan(request.clone()).await;
+    let plan_s = start.elapsed().as_secs_f64();
+    let (grasps, picks, failure) = match planned {
+        Ok(reply) => {
+            let picks: Vec<Option<Pick>> = reply.grasps.iter().map(|g| pick_of(cell, g)).collect();
+            let failure = format!("no executable grasp among {} planned", picks.len());
+            (grasps_json(&reply.grasps), picks, failure)
+        }
+        Err(e) => (json!([]), Vec::new(), format!("planning failed: {e}")),
+    };
+    let executable = picks
+        .into_iter()
+        .enumerate()
+        .filter_map(|(k, p)| p.filter(|p| reachable(cell, p)).map(|p| (k, p)))
+        .collect();
+    Plan {
+        record: NewAttempt {
+            cloud_hash: cloud_hash(cloud),
+            cloud_points: cloud.len(),
+            request: request_json(cell, &request),
+            grasps,
+            executed: None,
+            plan_s,
+        },
+        executable,
+        failure,
+    }
+}
+
+/// The plan request for `cloud` (base frame), with `seed`.
+fn request(cell: &CellConfig, cloud: &PointCloud, seed: u64) -> v1::PlanGraspsRequest {
+    let g = &cell.gripper;
+    let gripper = match (&g.catalogue, &g.file) {
+        (Some(name), _) => v1::GripperRef {
+            source: Some(v1::gripper_ref::Source::Name(name.clone())),
+        },
+        (None, file) => {
+            // Validated at load: the file parses.
+            let spec = file
+                .as_deref()
+                .and_then(|p| std::fs::read_to_string(p).ok())
+                .and_then(|t| toml::from_str::<grasp_planner::GripperSpec>(&t).ok());
+            v1::GripperRef {
+                source: spec.map(|s| {
+                    v1::gripper_ref::Source::Spec(grasp_proto::convert::to_gripper_spec(&s))
+                }),
+            }
+        }
+    };
+    let b = &cell.bin;
+    let v = |a: [f64; 3]| {
+        Some(v1::Vec3 {
+            x: a[0],
+            y: a[1],
+            z: a[2],
+        })
+    };
+    v1::PlanGraspsRequest {
+        cloud: Some(grasp_proto::convert::encode_cloud(cloud, "base")),
+        gripper: Some(gripper),
+        max_grasps: cell.server.max_grasps,
+        max_isf_runs: cell.server.max_isf_runs,
+        seed,
+        bin: Some(v1::BinSpec {
+            inner_min_m: v(b.inner_min_m),
+            inner_max_m: v(b.inner_max_m),
+            wall_thickness_m: b.wall_thickness_m,
+        }),
+        robot: Some(v1::RobotModel {
+            kind: v1::RobotKind::FanucLrMate200id7l.into(),
+            scene_from_base: Some(grasp_proto::convert::to_pose(&Pose::identity())),
+            flange_from_tool: Some(grasp_proto::convert::to_pose(
+                &cell.robot.flange_from_tool.pose(),
+            )),
+        }),
+        clearance_m: cell.server.clearance_m,
+        ..Default::default()
+    }
+}
+
+/// The request as stored: everything but the cloud.
+fn request_json(cell: &CellConfig, request: &v1::PlanGraspsRequest) -> Value {
+    json!({
+        "gripper": cell.gripper.catalogue.clone().map_or_else(
+            || json!({ "file": cell.gripper.file }),
+            |name| json!({ "name": name }),
+        ),
+        "frame_id": "base",
+        "max_grasps": request.max_grasps,
+        "max_isf_runs": request.max_isf_runs,
+        "seed": request.seed,
+        "clearance_m": request.clearance_m,
+        "deadline_s": cell.server.plan_deadline_s,
+        "bin": cell.bin,
+        "robot": {
+            "kind": cell.robot.kind,
+            "flange_from_tool": cell.robot.flange_from_tool,
+        },
+    })
+}
+
+/// A wire grasp as base-frame poses; `None` when a pose does not decode.
+fn pick_of(cell: &CellConfig, g: &v1::Grasp) -> Option<Pick> {
+    let grasp = grasp_proto::convert::pose("scene_from_tool", g.scene_from_tool.as_ref()?).ok()?;
+    let pregrasp = grasp_proto::convert::pose("pregrasp", g.pregrasp.as_ref()?).ok()?;
+    let lift = nalgebra::Translation3::new(0.0, 0.0, cell.robot.lift_m) * grasp;
+    let open_width_m = if g.open_width_m > g.width_m {
+        g.open_width_m
+    } else {
+        g.width_m + 0.01
+    };
+    Some(Pick {
+        grasp,
+        pregrasp,
+        lift,
+        width_m: g.width_m,
+        open_width_m: open_width_m.min(cell.gripper.driver.model().stroke_m),
+    })
+}
+
+/// Whether the arm reaches the pick's pre-grasp, grasp and lift poses.
+fn reachable(cell: &CellConfig, pick: &Pick) -> bool {
+    let model = cell.robot_model();
+    [pick.pregrasp, pick.grasp, pick.lift]
+        .iter()
+        .all(|p| !model.inverse(p).is_empty())
 }
 
 fn fault(device: &'static str, message: String) -> Ending {

@@ -80,9 +80,14 @@ fn sim_cell(server: &Server, name: &str, preset: Preset, seed: u64) -> CellConfi
     cell
 }
 
-/// Runs the agent on `cell`'s simulated cell: the summary, the stored attempts, and how many
-/// parts are left in the cell.
+/// Runs the agent on `cell`'s simulated cell: the summary, the stored attempts, how many
+/// parts the cell started with and how many are left.
 async fn run(cell: CellConfig) -> (Summary, Vec<Attempt>, usize, usize) {
+    run_stopped(cell, false).await
+}
+
+/// [`run`], asked to stop before it starts when `stop`.
+async fn run_stopped(cell: CellConfig, stop: bool) -> (Summary, Vec<Attempt>, usize, usize) {
     cell.validate().unwrap();
     let sim = SimulatedCell::start(&cell, cell.sim.as_ref().unwrap())
         .await
@@ -93,6 +98,9 @@ async fn run(cell: CellConfig) -> (Summary, Vec<Attempt>, usize, usize) {
     let mut agent = Agent::connect(cell, sim.rmi_addr(), sim.gripper_addr(), cameras)
         .await
         .unwrap();
+    agent
+        .stop_flag()
+        .store(stop, std::sync::atomic::Ordering::Relaxed);
     let summary = agent.run().await.unwrap();
     let attempts = agent.store().attempts().unwrap();
     agent.close().await.unwrap();
@@ -218,4 +226,38 @@ async fn no_object_detected_fails_the_attempt_and_the_next_grasp_is_tried() {
     assert_eq!(attempts[0].request["seed"], attempts[1].request["seed"]);
     assert_eq!(attempts[0].executed, Some(0));
     assert!(attempts[1].executed > attempts[0].executed);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stop_request_parks_and_ends_before_the_next_pick() {
+    let server = start_server().await;
+    let cell = sim_cell(&server, "stop", Preset::Single, 4);
+    let (summary, attempts, parts, left) = run_stopped(cell, true).await;
+    assert_eq!(summary.stop, StopReason::Requested);
+    assert_eq!((summary.attempts, summary.plans), (0, 0));
+    assert!(attempts.is_empty());
+    assert_eq!(left, parts);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_dry_run_plans_and_checks_reach_without_moving() {
+    let server = start_server().await;
+    let cell = sim_cell(&server, "dry", Preset::Single, 4);
+    let sim = SimulatedCell::start(&cell, cell.sim.as_ref().unwrap())
+        .await
+        .unwrap();
+    let tool = sim.physics.lock().tool_pose();
+    let mut cameras = Cameras::Sim(sim.physics.clone());
+    let found = grasp_agent::pick::dry_run(&cell, &mut cameras)
+        .await
+        .unwrap();
+    assert!(!found.bin_empty && found.points > 0, "{found:?}");
+    assert!(
+        found.planned > 0 && !found.executable.is_empty(),
+        "{found:?}"
+    );
+    assert!(found.executable.iter().all(|k| *k < found.planned));
+    // Nothing moved: the hand is where it started and the part is still there.
+    assert_eq!(sim.physics.lock().tool_pose(), tool);
+    assert_eq!(sim.physics.lock().parts_left(), 1);
 }

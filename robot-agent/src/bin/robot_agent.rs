@@ -19,6 +19,10 @@ struct Args {
     /// The cell description (see robot-agent/examples/).
     #[arg(long, env = "ROBOT_AGENT_CONFIG")]
     config: PathBuf,
+    /// Capture once, plan and check which grasps the arm reaches, without moving (nor
+    /// connecting to the robot or the gripper).
+    #[arg(long)]
+    dry_run: bool,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -70,7 +74,32 @@ async fn main() -> anyhow::Result<()> {
             .with_context(|| format!("robot.host {} has no address", cell.robot.host))?;
         (None, rmi, cell.gripper.address, Cameras::replay(&cell)?)
     };
+    if args.dry_run {
+        let mut cameras = cameras;
+        let found = grasp_agent::pick::dry_run(&cell, &mut cameras).await?;
+        println!(
+            "dry run: {} points{}, {} grasps planned in {:.2} s, executable: {:?}{}",
+            found.points,
+            if found.bin_empty {
+                " (the bin is empty)"
+            } else {
+                ""
+            },
+            found.planned,
+            found.plan_s,
+            found.executable,
+            found.failure.map(|f| format!(" ({f})")).unwrap_or_default()
+        );
+        return Ok(());
+    }
     let mut agent = Agent::connect(cell, rmi_addr, gripper_addr, cameras).await?;
+    // SIGTERM or Ctrl-C: finish the pick under way, park, and stop.
+    let stop = agent.stop_flag();
+    tokio::spawn(async move {
+        grasp_agent::simulator::shutdown_signal().await;
+        eprintln!("stopping after the pick under way");
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    });
     let summary = agent.run().await?;
     agent.close().await?;
     if let Some(sim) = sim {
