@@ -135,3 +135,51 @@ fn to_base(cloud: &PointCloud, base_from_camera: &Pose) -> Result<PointCloud, Ca
         None => PointCloud::new(points)?,
     })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Point3;
+
+    #[test]
+    fn replayed_clouds_come_in_name_order_in_the_base_frame_then_run_out() {
+        let dir = std::env::temp_dir().join(format!("grasp-agent-replay-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        // Two captures, written out of order; a file of another kind is skipped.
+        for (name, z) in [("b.ply", 0.8_f32), ("a.ply", 0.5)] {
+            let cloud = PointCloud::new(vec![Point3::new(0.0, 0.0, z)]).unwrap();
+            grasp_client::cloud_file::write_ply(&dir.join(name), &cloud).unwrap();
+        }
+        std::fs::write(dir.join("notes.txt"), "not a cloud").unwrap();
+
+        let mut cell: CellConfig =
+            toml::from_str(include_str!("../examples/sim-cell.toml")).unwrap();
+        cell.cameras.truncate(1);
+        cell.cameras[0].replay_dir = Some(dir.clone());
+        // The camera 1 m above the base origin, looking straight down.
+        let base_from_camera = Pose::from_parts(
+            nalgebra::Translation3::new(0.0, 0.0, 1.0),
+            nalgebra::UnitQuaternion::from_axis_angle(
+                &nalgebra::Vector3::x_axis(),
+                std::f64::consts::PI,
+            ),
+        );
+        cell.cameras[0].base_from_camera = crate::cell::PoseConfig::from_pose(&base_from_camera);
+        let mut cameras = Cameras::replay(&cell).unwrap();
+
+        let heights: Vec<f32> = (0..2)
+            .map(|_| {
+                let cloud = cameras.capture().unwrap();
+                assert_eq!(cloud.len(), 1);
+                cloud.points()[0].z
+            })
+            .collect();
+        // a.ply first: 0.5 m in front of the camera is 0.5 m above the base.
+        assert!((heights[0] - 0.5).abs() < 1e-6, "{heights:?}");
+        assert!((heights[1] - 0.2).abs() < 1e-6, "{heights:?}");
+        let error = cameras.capture().unwrap_err();
+        assert!(matches!(error, CaptureError::Exhausted { .. }), "{error}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
