@@ -8,6 +8,9 @@
 //! `picking.max_failures_in_a_row` failed attempts in a row, after `picking.max_picks`, or
 //! when asked to ([`Agent::stop_flag`]) once the pick under way is done.
 //!
+//! A plan the service did not answer (every endpoint tried by the client) is a failed
+//! attempt too, followed by a pause that doubles with each failure in a row.
+//!
 //! Faults: an RMI error (the connection dropped, an alarm) or a gripper error mid-pick ends
 //! the attempt as a fault; the agent recovers (reset and continue, or abort and initialize, or
 //! a new session), re-homes, opens the jaw, and scans and plans again. When recovery fails
@@ -41,6 +44,9 @@ use crate::store::{NewAttempt, Outcome, Store, cloud_hash};
 const RECOVERY_TRIES: u32 = 5;
 /// First pause between reconnection tries; doubles each time.
 const RECOVERY_BACKOFF: Duration = Duration::from_millis(100);
+/// The pause after the planning service failed to answer, doubling with each failure in a
+/// row (up to 16 times).
+const PLAN_BACKOFF: Duration = Duration::from_millis(250);
 /// Points this close to a wall are the wall when deciding whether the bin is empty, metres.
 const WALL_MARGIN_M: f32 = 0.005;
 
@@ -176,6 +182,8 @@ struct Plan {
     executable: Vec<(usize, Pick)>,
     /// The failure to record when nothing is executable.
     failure: String,
+    /// The service did not answer (unreachable, shedding, past the deadline).
+    service_failed: bool,
 }
 
 /// A grasp as the loop uses it: base-frame poses.
@@ -307,7 +315,13 @@ impl Agent {
             self.store
                 .finish(id, Outcome::Failed, Some(&plan.failure), 0.0, &json!([]))?;
             println!("attempt {id}: failed: {}", plan.failure);
-            return Ok(tally.failed(false, limits.max_failures_in_a_row));
+            let stop = tally.failed(false, limits.max_failures_in_a_row);
+            if plan.service_failed && stop.is_none() {
+                // The client has tried every endpoint: give the service time to come back.
+                let backoff = PLAN_BACKOFF * 2u32.pow(tally.in_a_row.min(4) - 1);
+                tokio::time::sleep(backoff).await;
+            }
+            return Ok(stop);
         }
         for (k, pick) in &plan.executable {
             // Recorded before the arm moves.
@@ -646,6 +660,7 @@ async fn plan(cell: &CellConfig, client: &GraspClient, cloud: &PointCloud, seed:
     let start = Instant::now();
     let planned = client.plan(request.clone()).await;
     let plan_s = start.elapsed().as_secs_f64();
+    let service_failed = planned.is_err();
     let (grasps, picks, failure) = match planned {
         Ok(reply) => {
             let picks: Vec<Option<Pick>> = reply.grasps.iter().map(|g| pick_of(cell, g)).collect();
@@ -670,6 +685,7 @@ async fn plan(cell: &CellConfig, client: &GraspClient, cloud: &PointCloud, seed:
         },
         executable,
         failure,
+        service_failed,
     }
 }
 

@@ -261,3 +261,37 @@ async fn a_dry_run_plans_and_checks_reach_without_moving() {
     assert_eq!(sim.physics.lock().tool_pose(), tool);
     assert_eq!(sim.physics.lock().parts_left(), 1);
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_planning_service_that_stops_answering_fails_attempts_without_moving() {
+    let server = start_server().await;
+    let mut cell = sim_cell(&server, "unavailable", Preset::Single, 4);
+    cell.picking.max_failures_in_a_row = 2;
+    let sim = SimulatedCell::start(&cell, cell.sim.as_ref().unwrap())
+        .await
+        .unwrap();
+    let cameras = Cameras::Sim(sim.physics.clone());
+    let mut agent = Agent::connect(cell, sim.rmi_addr(), sim.gripper_addr(), cameras)
+        .await
+        .unwrap();
+    // The server drains: every plan from now on is refused.
+    drop(server);
+    let summary = agent.run().await.unwrap();
+    let attempts = agent.store().attempts().unwrap();
+    check_stored_once(&summary, &attempts);
+    assert_eq!(summary.stop, StopReason::Failures(2), "{summary}");
+    assert_eq!(summary.plans, 2);
+    for a in &attempts {
+        assert_eq!(a.outcome, Outcome::Failed);
+        assert_eq!(a.executed, None);
+        assert!(
+            a.cause
+                .as_deref()
+                .is_some_and(|c| c.starts_with("planning failed")),
+            "{:?}",
+            a.cause
+        );
+    }
+    assert_eq!(sim.physics.lock().parts_left(), 1);
+    agent.close().await.unwrap();
+}
