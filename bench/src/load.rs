@@ -53,9 +53,14 @@ pub struct Args {
     /// Length of each phase-2 run, seconds.
     #[arg(long, default_value_t = 20.0)]
     seconds: f64,
-    /// How long a shed client waits before it tries again, milliseconds.
+    /// How long a shed client first waits before it tries again, milliseconds; the wait
+    /// doubles with each shed in a row, up to `--max-retry-ms` (as a well-behaved cell
+    /// controller backs off), and starts over after a plan.
     #[arg(long, default_value_t = 20)]
     retry_ms: u64,
+    /// Longest wait after a shed, milliseconds.
+    #[arg(long, default_value_t = 640)]
+    max_retry_ms: u64,
 }
 
 #[derive(Debug, Serialize)]
@@ -373,24 +378,32 @@ async fn many_clients(
     client.plan(requests[0].clone()).await?;
     let (idle_rss, _) = memory(pid);
     let end = Instant::now() + Duration::from_secs_f64(args.seconds);
-    let retry = Duration::from_millis(args.retry_ms);
+    let (first_retry, max_retry) = (
+        Duration::from_millis(args.retry_ms),
+        Duration::from_millis(args.max_retry_ms.max(args.retry_ms)),
+    );
     let tasks: Vec<_> = (0..clients)
         .map(|c| {
             let (client, requests) = (client.clone(), requests.clone());
             tokio::spawn(async move {
                 let mut seen = Seen::default();
                 let mut i = c;
+                let mut retry = first_retry;
                 while Instant::now() < end {
                     let request = requests[i % requests.len()].clone();
                     i += 1;
                     let t = Instant::now();
                     match client.plan(request).await {
-                        Ok(_) => seen.ok += 1,
+                        Ok(_) => {
+                            seen.ok += 1;
+                            retry = first_retry;
+                        }
                         Err(ClientError::Status(s))
                             if s.code() == grasp_client::Code::ResourceExhausted =>
                         {
                             seen.shed_ms.push(ms(t.elapsed()));
                             tokio::time::sleep(retry).await;
+                            retry = (retry * 2).min(max_retry);
                         }
                         Err(_) => seen.errors += 1,
                     }
