@@ -392,7 +392,7 @@ fn draw_legend(canvas: &mut Canvas, top: usize, px_per_m: f64) {
     canvas.fill(6, row1, 10, 7, BEST);
     let mut x = canvas.text(20, row1, "RANK 1", TEXT);
     canvas.fill(x + 12, row1, 10, 7, OTHER);
-    x = canvas.text(x + 26, row1, "RANK 2 ON", TEXT);
+    x = canvas.text(x + 26, row1, "OTHER RANKS", TEXT);
     canvas.text(
         x + 18,
         row1,
