@@ -8,7 +8,7 @@
 //! held for as long as the decoded request lives.
 
 use std::pin::Pin;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex, PoisonError};
 use std::task::{Context, Poll};
 
@@ -33,7 +33,6 @@ pub struct Admitted(Arc<Ticket>);
 struct Ticket {
     _place: OwnedSemaphorePermit,
     bytes: Mutex<Option<OwnedSemaphorePermit>>,
-    counted: AtomicUsize,
     metrics: Arc<Metrics>,
 }
 
@@ -45,16 +44,20 @@ impl Ticket {
             Some(h) => h.merge(permit),
             None => *held = Some(permit),
         }
-        self.counted.fetch_add(n, Ordering::Relaxed);
         self.metrics.request_bytes_in_flight.inc_by(n as i64);
     }
 }
 
 impl Drop for Ticket {
     fn drop(&mut self) {
-        self.metrics
-            .request_bytes_in_flight
-            .dec_by(self.counted.load(Ordering::Relaxed) as i64);
+        // What the gauge was given is what the merged permit holds.
+        let held = self
+            .bytes
+            .get_mut()
+            .unwrap_or_else(PoisonError::into_inner)
+            .as_ref()
+            .map_or(0, OwnedSemaphorePermit::num_permits);
+        self.metrics.request_bytes_in_flight.dec_by(held as i64);
     }
 }
 
@@ -152,7 +155,6 @@ impl Shared {
         Ok(Admitted(Arc::new(Ticket {
             _place: place,
             bytes: Mutex::new(None),
-            counted: AtomicUsize::new(0),
             metrics: self.metrics.clone(),
         })))
     }
