@@ -319,7 +319,7 @@ async fn short_deadline(
     args: &Args,
 ) -> anyhow::Result<DeadlineRow> {
     let deadline = Duration::from_millis(args.deadline_ms);
-    let warm = connect(urls, Duration::from_secs(60)).await?;
+    let warm = connect(urls, Duration::from_mins(1)).await?;
     for r in requests.iter() {
         warm.plan(r.clone()).await?;
     }
@@ -374,7 +374,7 @@ async fn many_clients(
     clients: usize,
     args: &Args,
 ) -> anyhow::Result<LoadRow> {
-    let client = connect(urls, Duration::from_secs(60)).await?;
+    let client = connect(urls, Duration::from_mins(1)).await?;
     client.plan(requests[0].clone()).await?;
     let (idle_rss, _) = memory(pid);
     let end = Instant::now() + Duration::from_secs_f64(args.seconds);

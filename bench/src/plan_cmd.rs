@@ -1,8 +1,9 @@
 //! The `plan` benchmark: the planning pipeline on simulated `single`, `light` and `heavy`
 //! scenes over several seeds, with physics lift tests of the rank-1 and a random grasp.
 
-use grasp_bench::planning::{Lifts, ScenarioReport, default_parts, preset_name, run_scenario};
-use grasp_planner::{Gripper, catalogue};
+use grasp_bench::planning::{
+    Lifts, ScenarioReport, default_parts, load_gripper, preset_name, run_scenario,
+};
 use grasp_sim::Preset;
 use serde::Serialize;
 
@@ -39,6 +40,19 @@ pub struct Args {
     /// The gripper: a built-in name or a gripper TOML file.
     #[arg(long, default_value = "default")]
     gripper: String,
+    /// The explorer: `baseline` (the bandit) or `learned` (needs `--model`).
+    #[arg(long, default_value = "baseline", value_parser = ["baseline", "learned"])]
+    mode: String,
+    /// The learned explorer's model (from `grasp-train train`), for `--mode learned`;
+    /// the default is the shipped model of the gripper, `models/GRIPPER.onnx`.
+    #[arg(long)]
+    model: Option<std::path::PathBuf>,
+    /// The first scene seed (seeds `--first-seed` to `--first-seed` + `--seeds` − 1).
+    #[arg(long, default_value_t = 1)]
+    first_seed: u64,
+    /// Presets to run, comma-separated.
+    #[arg(long, value_delimiter = ',', default_values_t = ["single".to_owned(), "light".to_owned(), "heavy".to_owned()])]
+    presets: Vec<String>,
 }
 
 #[derive(Serialize)]
@@ -51,6 +65,10 @@ struct Summary {
     scenes_with_n: usize,
     mean_grasps_found: f64,
     median_isf_runs: f64,
+    /// ISF runs over all scenes per grasp returned over all scenes.
+    isf_runs_per_grasp: Option<f64>,
+    /// Mean grasps per scene whose start the learned explorer proposed.
+    mean_learned_grasps: f64,
     mean_collision_rejections: f64,
     mean_reach_rejections: f64,
     lift_success_top1: Option<f64>,
@@ -66,6 +84,7 @@ struct Report {
     n: usize,
     seeds: u64,
     gripper: String,
+    mode: String,
     parts: Vec<String>,
     threads: usize,
     presets: Vec<Summary>,
@@ -96,13 +115,28 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     } else {
         Lifts::TopAndRandom
     };
+    let model = load_model(args, &gripper)?;
     let mut presets = Vec::new();
     let mut all = Vec::new();
-    for preset in [Preset::Single, Preset::Light, Preset::Heavy] {
+    for name in &args.presets {
+        let preset = grasp_bench::planning::preset_from_name(name)?;
         let mut rows = Vec::new();
-        for seed in 1..=args.seeds {
-            eprintln!("plan: {} seed {seed}/{}", preset_name(preset), args.seeds);
-            rows.push(run_scenario(preset, seed, &parts, &gripper, args.n, lifts)?);
+        for seed in args.first_seed..args.first_seed + args.seeds {
+            eprintln!(
+                "plan: {} seed {seed} ({} of {})",
+                preset_name(preset),
+                seed - args.first_seed + 1,
+                args.seeds
+            );
+            rows.push(run_scenario(
+                preset,
+                seed,
+                &parts,
+                &gripper,
+                args.n,
+                lifts,
+                model.as_ref(),
+            )?);
         }
         presets.push(summarise(preset, &rows));
         all.extend(rows);
@@ -111,6 +145,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         n: args.n,
         seeds: args.seeds,
         gripper: gripper.name().to_owned(),
+        mode: args.mode.clone(),
         parts: if parts.is_empty() {
             vec!["all".to_owned()]
         } else {
@@ -123,57 +158,73 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        println!(
-            "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6} {:>7} {:>7} {:>7}",
-            "preset",
-            "scenes",
-            "first_ms",
-            "n_ms",
-            "with_n",
-            "grasps",
-            "isf_runs",
-            "coll",
-            "reach",
-            "lift_1",
-            "lift_rn",
-            "lift_al"
-        );
-        let opt = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
-        for s in &report.presets {
-            println!(
-                "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7.1} {:>8.0} {:>6.1} {:>6.1} {:>7} {:>7} {:>7}",
-                s.preset,
-                s.scenes,
-                opt(s.median_time_to_first_ms),
-                opt(s.median_time_to_n_ms),
-                s.scenes_with_n,
-                s.mean_grasps_found,
-                s.median_isf_runs,
-                s.mean_collision_rejections,
-                s.mean_reach_rejections,
-                opt(s.lift_success_top1.map(|v| v * 100.0)),
-                opt(s.lift_success_random.map(|v| v * 100.0)),
-                opt(s.lift_success_all.map(|v| v * 100.0)),
-            );
-        }
+        print_table(&report);
     }
     Ok(())
 }
 
-/// A built-in gripper by name, or a gripper TOML file.
-pub fn load_gripper(name_or_path: &str) -> anyhow::Result<Gripper> {
-    if let Some(g) = catalogue::builtin(name_or_path) {
-        return Ok(g);
-    }
-    let path = std::path::Path::new(name_or_path);
-    anyhow::ensure!(
-        path.extension().is_some_and(|e| e == "toml"),
-        "--gripper {name_or_path:?} is neither a built-in ({}) nor a .toml file",
-        catalogue::BUILTIN_NAMES.join(", ")
+fn print_table(report: &Report) {
+    println!(
+        "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7} {:>8} {:>9} {:>6} {:>6} {:>7} {:>7} {:>7}",
+        "preset",
+        "scenes",
+        "first_ms",
+        "n_ms",
+        "with_n",
+        "grasps",
+        "isf_runs",
+        "runs/gr",
+        "coll",
+        "reach",
+        "lift_1",
+        "lift_rn",
+        "lift_al"
     );
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow::anyhow!("reading --gripper {}: {e}", path.display()))?;
-    Gripper::from_toml(&text).map_err(|e| anyhow::anyhow!("--gripper {}: {e}", path.display()))
+    let opt = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
+    for s in &report.presets {
+        println!(
+            "{:<7} {:>6} {:>9} {:>9} {:>7} {:>7.1} {:>8.0} {:>9} {:>6.1} {:>6.1} {:>7} {:>7} {:>7}",
+            s.preset,
+            s.scenes,
+            opt(s.median_time_to_first_ms),
+            opt(s.median_time_to_n_ms),
+            s.scenes_with_n,
+            s.mean_grasps_found,
+            s.median_isf_runs,
+            opt(s.isf_runs_per_grasp),
+            s.mean_collision_rejections,
+            s.mean_reach_rejections,
+            opt(s.lift_success_top1.map(|v| v * 100.0)),
+            opt(s.lift_success_random.map(|v| v * 100.0)),
+            opt(s.lift_success_all.map(|v| v * 100.0)),
+        );
+    }
+}
+
+/// The learned explorer's model for `--mode learned` (`--model`, or the gripper's shipped
+/// model), checked to be the gripper's; `None` for the baseline.
+fn load_model(
+    args: &Args,
+    gripper: &grasp_planner::Gripper,
+) -> anyhow::Result<Option<grasp_learned::Model>> {
+    if args.mode != "learned" {
+        return Ok(None);
+    }
+    let path = args.model.clone().unwrap_or_else(|| {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models")
+            .join(format!("{}.onnx", gripper.name()))
+    });
+    let model = grasp_learned::Model::load(&path)
+        .map_err(|e| anyhow::anyhow!("--model {}: {e}", path.display()))?;
+    anyhow::ensure!(
+        model.info().gripper == gripper.name(),
+        "--model {} was trained for gripper {:?}, not {:?}",
+        path.display(),
+        model.info().gripper,
+        gripper.name()
+    );
+    Ok(Some(model))
 }
 
 fn summarise(preset: Preset, rows: &[ScenarioReport]) -> Summary {
@@ -191,6 +242,12 @@ fn summarise(preset: Preset, rows: &[ScenarioReport]) -> Summary {
         scenes_with_n: rows.iter().filter(|r| r.time_to_n_ms.is_some()).count(),
         mean_grasps_found: rows.iter().map(|r| r.grasps_found as f64).sum::<f64>() / n,
         median_isf_runs: median(rows.iter().map(|r| r.isf_runs as f64).collect()).unwrap_or(0.0),
+        isf_runs_per_grasp: {
+            let grasps: usize = rows.iter().map(|r| r.grasps_found).sum();
+            let runs: usize = rows.iter().map(|r| r.isf_runs).sum();
+            (grasps > 0).then(|| runs as f64 / grasps as f64)
+        },
+        mean_learned_grasps: rows.iter().map(|r| r.learned_grasps as f64).sum::<f64>() / n,
         mean_collision_rejections: rows
             .iter()
             .map(|r| r.collision_rejections as f64)

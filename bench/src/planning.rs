@@ -53,6 +53,8 @@ pub struct ScenarioReport {
     pub checks_ms: f64,
     /// Proposing the starts (the explorer), ms.
     pub explore_ms: f64,
+    /// Grasps whose start the learned explorer proposed.
+    pub learned_grasps: usize,
     /// Lift test of the rank-1 grasp (absent when no grasp or lifts not run).
     pub lift_top1: Option<bool>,
     /// Why the rank-1 lift failed.
@@ -121,8 +123,10 @@ pub enum Lifts {
     Every,
 }
 
-/// Generates the scene `preset`/`seed` from `parts` (see [`scene_config`]), plans `n` grasps,
-/// and lift-tests the grasps `lifts` names.
+/// Generates the scene `preset`/`seed` from `parts` (see [`scene_config`]), plans `n` grasps
+/// (with the learned explorer on `model` when one is given, else the baseline), and
+/// lift-tests the grasps `lifts` names.
+#[allow(clippy::too_many_arguments)]
 pub fn run_scenario(
     preset: Preset,
     seed: u64,
@@ -130,6 +134,7 @@ pub fn run_scenario(
     gripper: &Gripper,
     n: usize,
     lifts: Lifts,
+    model: Option<&grasp_learned::Model>,
 ) -> anyhow::Result<ScenarioReport> {
     let t = Instant::now();
     let sim = generate_scene(&scene_config(preset, seed, parts))?;
@@ -140,7 +145,18 @@ pub fn run_scenario(
     let index_ms = ms(t);
     let request = request_for(&sim.scene.bin, n, seed);
     // A scene whose parts all bounced out of the bin leaves nothing to plan on.
-    let result = match plan(&surface, gripper, &request) {
+    let planned = match model {
+        Some(model) => grasp_learned::plan_learned(
+            &surface,
+            gripper,
+            &request,
+            model,
+            &grasp_planner::Cancel::new(),
+            &mut |_| true,
+        ),
+        None => plan(&surface, gripper, &request),
+    };
+    let result = match planned {
         Err(PlanError::EmptyRegion) => PlanResult {
             grasps: Vec::new(),
             stats: PlanStats::default(),
@@ -196,11 +212,40 @@ pub fn run_scenario(
         isf_ms: s.isf_s * 1e3,
         checks_ms: s.checks_s * 1e3,
         explore_ms: s.explore_s * 1e3,
+        learned_grasps: result
+            .grasps
+            .iter()
+            .filter(|g| g.explorer == grasp_planner::plan::LEARNED_EXPLORER)
+            .count(),
         lift_top1,
         lift_top1_failure,
         lift_random,
         lift_by_rank,
     })
+}
+
+/// A built-in gripper by name, or a gripper TOML file.
+pub fn load_gripper(name_or_path: &str) -> anyhow::Result<Gripper> {
+    if let Some(g) = grasp_planner::catalogue::builtin(name_or_path) {
+        return Ok(g);
+    }
+    let path = std::path::Path::new(name_or_path);
+    anyhow::ensure!(
+        path.extension().is_some_and(|e| e == "toml"),
+        "--gripper {name_or_path:?} is neither a built-in ({}) nor a .toml file",
+        grasp_planner::catalogue::BUILTIN_NAMES.join(", ")
+    );
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("reading --gripper {}: {e}", path.display()))?;
+    Gripper::from_toml(&text).map_err(|e| anyhow::anyhow!("--gripper {}: {e}", path.display()))
+}
+
+/// The preset a CLI name names.
+pub fn preset_from_name(name: &str) -> anyhow::Result<Preset> {
+    [Preset::Single, Preset::Light, Preset::Heavy]
+        .into_iter()
+        .find(|p| preset_name(*p) == name)
+        .ok_or_else(|| anyhow::anyhow!("unknown preset {name:?}: single, light or heavy"))
 }
 
 /// The CLI name of a preset.

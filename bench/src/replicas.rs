@@ -193,7 +193,7 @@ async fn measure(
 ) -> anyhow::Result<Throughput> {
     let client = GraspClient::connect(&ClientConfig {
         endpoints: urls.to_vec(),
-        deadline: Duration::from_secs(120),
+        deadline: Duration::from_mins(2),
         ..ClientConfig::default()
     })
     .await?;

@@ -33,6 +33,12 @@ pub struct Args {
     /// With `--replicas`: plans in flight at once.
     #[arg(long, default_value_t = 4)]
     callers: usize,
+    /// The planning mode: `baseline`, or `learned` (the server serves `--models-dir`).
+    #[arg(long, default_value = "baseline", value_parser = ["baseline", "learned"])]
+    mode: String,
+    /// With `--mode learned`: the server's models directory.
+    #[arg(long, default_value = concat!(env!("CARGO_MANIFEST_DIR"), "/../models"))]
+    models_dir: std::path::PathBuf,
 }
 
 /// The workload of the service benchmarks: heavy sim scenes of the default gripper's part.
@@ -49,6 +55,7 @@ pub struct Heavy {
 #[derive(Serialize)]
 struct Report {
     preset: &'static str,
+    mode: String,
     scenes: u64,
     calls: usize,
     n: u32,
@@ -124,7 +131,16 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         args.heavy.scenes > 0 && args.calls > 0 && args.heavy.n > 0,
         "--scenes, --calls and --n must be at least 1"
     );
-    let (requests, mut points) = heavy_requests(&args.heavy)?;
+    let (mut requests, mut points) = heavy_requests(&args.heavy)?;
+    let learned = args.mode == "learned";
+    for r in &mut requests {
+        r.mode = if learned {
+            v1::Mode::Learned
+        } else {
+            v1::Mode::Baseline
+        }
+        .into();
+    }
     if let Some(replicas) = args.replicas {
         anyhow::ensure!(
             replicas > 0 && args.callers > 0,
@@ -162,6 +178,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             metrics_listen: "127.0.0.1:0".parse()?,
             max_message_bytes: 256 * 1024 * 1024,
             max_plan_time_s: 60.0,
+            models_dir: learned.then(|| args.models_dir.clone()),
             ..grasp_server::Config::default()
         };
         let server = tokio::spawn(grasp_server::run(
@@ -176,7 +193,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         let bound = bound_rx.await?;
         let client_config = ClientConfig {
             endpoints: vec![format!("http://{}", bound.grpc)],
-            deadline: Duration::from_secs(60),
+            deadline: Duration::from_mins(1),
             ..ClientConfig::default()
         };
         let client = GraspClient::connect(&client_config).await?;
@@ -208,6 +225,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let floor_p50 = percentile(&mut floor, 0.5);
     let report = Report {
         preset: "heavy",
+        mode: args.mode.clone(),
         scenes: args.heavy.scenes,
         calls: args.calls,
         n: args.heavy.n,

@@ -332,7 +332,7 @@ impl GraspClient {
         // A deadline too far to represent is no deadline: a year is as good.
         let now = Instant::now();
         now.checked_add(self.deadline)
-            .unwrap_or_else(|| now + Duration::from_secs(365 * 24 * 3600))
+            .unwrap_or_else(|| now + Duration::from_hours(365 * 24))
     }
 
     /// One balanced unary call: `send` on the picked endpoint's channel, retried per

@@ -1,8 +1,9 @@
 //! Depth rendering of a point cloud for a pinhole camera (the paper's Fig. 6: closer is
-//! whiter), and the jet colour map of the same image.
+//! whiter), the jet colour map of the same image, and the orthographic height map the learned
+//! explorer reads ([`render_height_map`]: a virtual camera looking along the approach over the
+//! region of interest, so a model does not depend on where the real cameras are).
 //!
-//! Pure functions over plain buffers: the learned explorer consumes the depth image directly,
-//! and image-file encoding lives with whoever writes files.
+//! Pure functions over plain buffers; image-file encoding lives with whoever writes files.
 
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
@@ -150,6 +151,161 @@ pub fn to_jet_rgb(image: &DepthImage, near_m: f32, far_m: f32) -> Vec<u8> {
     rgb
 }
 
+/// An orthographic height map of cloud points seen along an approach direction: the view of
+/// a virtual camera that looks the way the tool moves, one pixel per `pixel_m` square.
+///
+/// Image axes: `+u` along [`HeightMap::axes`]`[0]`, `+v` along `axes[1]`; a pixel's height is
+/// the highest point (against the approach) that falls in it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct HeightMap {
+    /// Width, pixels.
+    pub width_px: u32,
+    /// Height, pixels.
+    pub height_px: u32,
+    /// Pixel edge, metres.
+    pub pixel_m: f64,
+    /// The approach direction (unit): the virtual camera's optical axis.
+    pub approach: crate::math::Vector3,
+    /// The image's `u` and `v` directions in the scene (unit, perpendicular to the approach
+    /// and to each other).
+    pub axes: [crate::math::Vector3; 2],
+    /// The scene point at the corner of pixel (0, 0) in the image plane (height 0).
+    pub origin: crate::math::Point3,
+    /// Row-major heights against the approach, metres (`NaN` = nothing seen).
+    pub height_m: Vec<f32>,
+    /// Row-major index of the cloud point that set each pixel's height (`u32::MAX` = none).
+    pub point: Vec<u32>,
+    /// Row-major normal of that point in image coordinates (`u`, `v`, against the approach);
+    /// zero where nothing was seen or the cloud has no normals.
+    pub normal: Vec<[f32; 3]>,
+}
+
+/// Why a height map could not be rendered.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum HeightMapError {
+    /// No points were given.
+    #[error("no points to render")]
+    Empty,
+    /// The pixel edge is not a positive finite length.
+    #[error("pixel edge {0} m is not a positive length")]
+    BadPixel(f64),
+    /// The points span more pixels than [`HeightMap::MAX_PIXELS`].
+    #[error("the points span {0} pixels, more than the limit of {max}", max = HeightMap::MAX_PIXELS)]
+    TooLarge(u64),
+}
+
+impl HeightMap {
+    /// The most pixels a height map holds (2048 × 2048), checked before allocating.
+    pub const MAX_PIXELS: u64 = 1 << 22;
+
+    /// The pixel `(u, v)` a scene point falls in, or `None` outside the image.
+    #[must_use]
+    pub fn pixel_of(&self, p: &crate::math::Point3) -> Option<(u32, u32)> {
+        let d = p - self.origin;
+        let (x, y) = (
+            d.dot(&self.axes[0]) / self.pixel_m,
+            d.dot(&self.axes[1]) / self.pixel_m,
+        );
+        let inside =
+            x >= 0.0 && y >= 0.0 && x < f64::from(self.width_px) && y < f64::from(self.height_px);
+        inside.then_some((x as u32, y as u32))
+    }
+
+    /// The angle of a scene direction in the image plane, radians from `+u` toward `+v`.
+    #[must_use]
+    pub fn angle_of(&self, dir: &crate::math::Vector3) -> f64 {
+        dir.dot(&self.axes[1]).atan2(dir.dot(&self.axes[0]))
+    }
+
+    /// The scene direction (across the approach) at `angle` radians from `+u` toward `+v`.
+    #[must_use]
+    pub fn direction_at(&self, angle: f64) -> crate::math::Vector3 {
+        self.axes[0] * angle.cos() + self.axes[1] * angle.sin()
+    }
+}
+
+/// Renders the cloud points `indices` into a [`HeightMap`] looking along `approach` (unit),
+/// `pixel_m` per pixel, framed on the points' extent across the approach plus `border_px`
+/// empty pixels each side. The image axes are fixed by the approach alone (the scene's `x`
+/// projected, or `y` when the approach is along `x`), so one scene gives one image.
+pub fn render_height_map(
+    cloud: &crate::PointCloud,
+    indices: &[usize],
+    approach: &crate::math::Vector3,
+    pixel_m: f64,
+    border_px: u32,
+) -> Result<HeightMap, HeightMapError> {
+    use crate::math::Vector3;
+    if indices.is_empty() {
+        return Err(HeightMapError::Empty);
+    }
+    if !(pixel_m.is_finite() && pixel_m > 0.0) {
+        return Err(HeightMapError::BadPixel(pixel_m));
+    }
+    let approach = approach.normalize();
+    let seed = if approach.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let u_axis = (seed - approach * approach.dot(&seed)).normalize();
+    let v_axis = approach.cross(&u_axis);
+    let points = cloud.points();
+    let (mut lo, mut hi) = ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]);
+    for &i in indices {
+        let p = to_real(&points[i]).coords;
+        for (k, axis) in [u_axis, v_axis].iter().enumerate() {
+            let c = p.dot(axis);
+            lo[k] = lo[k].min(c);
+            hi[k] = hi[k].max(c);
+        }
+    }
+    let border = f64::from(border_px);
+    let size = |k: usize| ((hi[k] - lo[k]) / pixel_m).floor() + 1.0 + 2.0 * border;
+    let (w, h) = (size(0), size(1));
+    if w * h > HeightMap::MAX_PIXELS as f64 {
+        return Err(HeightMapError::TooLarge((w * h) as u64));
+    }
+    let (w, h) = (w as u32, h as u32);
+    let origin = crate::math::Point3::from(
+        u_axis * (lo[0] - border * pixel_m) + v_axis * (lo[1] - border * pixel_m),
+    );
+    let n = w as usize * h as usize;
+    let mut map = HeightMap {
+        width_px: w,
+        height_px: h,
+        pixel_m,
+        approach,
+        axes: [u_axis, v_axis],
+        origin,
+        height_m: vec![f32::NAN; n],
+        point: vec![u32::MAX; n],
+        normal: vec![[0.0; 3]; n],
+    };
+    let normals = cloud.normals();
+    for &i in indices {
+        let p = to_real(&points[i]);
+        let Some((u, v)) = map.pixel_of(&p) else {
+            continue;
+        };
+        let cell = v as usize * w as usize + u as usize;
+        let height = (-approach.dot(&p.coords)) as f32;
+        if map.height_m[cell].is_nan() || height > map.height_m[cell] {
+            map.height_m[cell] = height;
+            map.point[cell] = i as u32;
+            if let Some(normals) = normals {
+                let nrm = normals[i].cast::<f64>();
+                map.normal[cell] = [
+                    nrm.dot(&u_axis) as f32,
+                    nrm.dot(&v_axis) as f32,
+                    (-nrm.dot(&approach)) as f32,
+                ];
+            }
+        }
+    }
+    Ok(map)
+}
+
 /// MATLAB's jet colour map at `t` in `[0, 1]`.
 fn jet(t: f32) -> [u8; 3] {
     let channel =
@@ -222,6 +378,36 @@ mod tests {
         assert_eq!(&rgb[3..6], &[0, 0, 128], "far is dark blue");
         assert_eq!(&rgb[6..9], &[0, 0, 0]);
         assert_eq!(depth_range_m(&img), Some((0.5, 1.0)));
+    }
+
+    #[test]
+    fn a_height_map_keeps_the_highest_point_and_round_trips_pixels_and_angles() {
+        let pts = vec![
+            Point3::new(0.0f32, 0.0, 0.01),
+            Point3::new(0.0005, 0.0005, 0.03),
+            Point3::new(0.02, 0.01, 0.0),
+        ];
+        let cloud = crate::PointCloud::new(pts).unwrap();
+        let down = Vector3::new(0.0, 0.0, -1.0);
+        let map = render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2).unwrap();
+        // 20 × 10 mm at 1 mm a pixel, one more for the far edge, two each side (the f32
+        // coordinates may fall a hair short of the edge).
+        assert!((24..=25).contains(&map.width_px) && (14..=15).contains(&map.height_px));
+        let (u, v) = map.pixel_of(&P::new(0.0, 0.0, 0.0)).unwrap();
+        let cell = (v * map.width_px + u) as usize;
+        assert_eq!(map.point[cell], 1, "the higher point wins its pixel");
+        assert!((map.height_m[cell] - 0.03).abs() < 1e-6);
+        assert_eq!(map.height_m.iter().filter(|h| h.is_finite()).count(), 2);
+        let dir = Vector3::new(0.6, 0.8, 0.0);
+        assert!((map.direction_at(map.angle_of(&dir)) - dir).norm() < 1e-12);
+        assert!(matches!(
+            render_height_map(&cloud, &[0, 2], &down, 1e-9, 0),
+            Err(HeightMapError::TooLarge(_))
+        ));
+        assert_eq!(
+            render_height_map(&cloud, &[], &down, 0.001, 0),
+            Err(HeightMapError::Empty)
+        );
     }
 
     #[test]

@@ -475,6 +475,9 @@ pub fn gripper_info(g: &grasp_planner::Gripper, include_spec: bool) -> v1::Gripp
         fingers: u32::try_from(g.fingers().len()).unwrap_or(u32::MAX),
         surface_points: u32::try_from(g.surface().len()).unwrap_or(u32::MAX),
         spec: include_spec.then(|| to_gripper_spec(g.spec())),
+        // The server fills these from its models.
+        has_model: false,
+        model_trained_on: String::new(),
     }
 }
 

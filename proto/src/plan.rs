@@ -63,7 +63,8 @@ pub fn plan_request(r: &v1::PlanGraspsRequest) -> Result<PlanRequest, Conversion
         }
     };
     let mode = match v1::Mode::try_from(r.mode) {
-        Ok(v1::Mode::Unspecified | v1::Mode::Baseline) => Mode::Baseline,
+        Ok(v1::Mode::Unspecified) => Mode::Auto,
+        Ok(v1::Mode::Baseline) => Mode::Baseline,
         Ok(v1::Mode::Learned) => Mode::Learned,
         Err(_) => return Err(invalid("mode", format!("unknown mode {}", r.mode))),
     };
@@ -123,6 +124,7 @@ pub fn to_grasp(rank: usize, g: &Grasp) -> v1::Grasp {
         open_width_m: g.open_width_m,
         approach: Some(to_vec3(&g.approach)),
         jaw_axis: Some(to_vec3(&g.jaw_axis)),
+        explorer: g.explorer.to_owned(),
     }
 }
 
@@ -130,9 +132,16 @@ fn count(n: usize) -> u32 {
     u32::try_from(n).unwrap_or(u32::MAX)
 }
 
-/// The wire form of plan statistics.
+/// The wire form of plan statistics; `mode` is the one planning ran in and `learned_grasps`
+/// how many of the grasps the learned explorer's starts gave.
 #[must_use]
-pub fn to_stats(s: &PlanStats, points: usize, prepare_s: f64) -> v1::PlanStats {
+pub fn to_stats(
+    s: &PlanStats,
+    points: usize,
+    prepare_s: f64,
+    mode: Mode,
+    learned_grasps: usize,
+) -> v1::PlanStats {
     v1::PlanStats {
         isf_runs: count(s.isf_runs),
         isf_iterations: s.isf_iterations as u64,
@@ -152,17 +161,29 @@ pub fn to_stats(s: &PlanStats, points: usize, prepare_s: f64) -> v1::PlanStats {
         .into(),
         points: count(points),
         prepare_s,
+        mode: match mode {
+            Mode::Learned => v1::Mode::Learned,
+            Mode::Baseline | Mode::Auto => v1::Mode::Baseline,
+        }
+        .into(),
+        learned_grasps: count(learned_grasps),
     }
 }
 
-/// The wire form of a plan result (ranks from 1).
+/// The wire form of a plan result (ranks from 1); `mode` is the one planning ran in.
 #[must_use]
 pub fn to_response(
     result: &PlanResult,
     frame_id: &str,
     points: usize,
     prepare_s: f64,
+    mode: Mode,
 ) -> v1::PlanGraspsResponse {
+    let learned = result
+        .grasps
+        .iter()
+        .filter(|g| g.explorer == grasp_planner::plan::LEARNED_EXPLORER)
+        .count();
     v1::PlanGraspsResponse {
         grasps: result
             .grasps
@@ -170,7 +191,7 @@ pub fn to_response(
             .enumerate()
             .map(|(i, g)| to_grasp(i + 1, g))
             .collect(),
-        stats: Some(to_stats(&result.stats, points, prepare_s)),
+        stats: Some(to_stats(&result.stats, points, prepare_s, mode, learned)),
         frame_id: frame_id.to_owned(),
     }
 }

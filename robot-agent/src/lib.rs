@@ -33,7 +33,7 @@ pub mod store;
 /// The instant `timeout` from now; a timeout too long for the clock waits for ever in
 /// practice (a century) instead of overflowing.
 pub(crate) fn deadline_after(timeout: std::time::Duration) -> tokio::time::Instant {
-    const CENTURY: std::time::Duration = std::time::Duration::from_secs(100 * 365 * 24 * 3600);
+    const CENTURY: std::time::Duration = std::time::Duration::from_hours(100 * 365 * 24);
     let now = tokio::time::Instant::now();
     now.checked_add(timeout.min(CENTURY)).unwrap_or(now)
 }

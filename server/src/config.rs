@@ -49,6 +49,13 @@ pub struct Config {
     /// Directory of extra gripper TOML files added to the built-in catalogue.
     #[arg(long, env = "GRASP_GRIPPERS_DIR")]
     pub grippers_dir: Option<PathBuf>,
+    /// Directory of learned-explorer models, `GRIPPER.onnx` per gripper (from `grasp-train`);
+    /// watched for replaced files.
+    #[arg(long, env = "GRASP_MODELS_DIR")]
+    pub models_dir: Option<PathBuf>,
+    /// How often `--models-dir` is looked at for new or replaced models, seconds.
+    #[arg(long, env = "GRASP_MODELS_POLL_S", default_value_t = 2.0)]
+    pub models_poll_s: f64,
     /// After SIGTERM, how long to keep serving with health `NOT_SERVING` before refusing new
     /// connections (lets load balancers notice), seconds.
     #[arg(long, env = "GRASP_DRAIN_DELAY_S", default_value_t = 0.0)]
@@ -100,6 +107,8 @@ impl Default for Config {
             max_queued_plans: 8,
             max_plan_time_s: 10.0,
             grippers_dir: None,
+            models_dir: None,
+            models_poll_s: 2.0,
             tls_cert: None,
             tls_key: None,
             tls_client_ca: None,
@@ -153,6 +162,13 @@ impl Config {
                     "must be a number of seconds in [0, 3600]",
                 );
             }
+        }
+        if !(self.models_poll_s.is_finite() && (0.01..=3600.0).contains(&self.models_poll_s)) {
+            return err(
+                "models-poll-s",
+                self.models_poll_s.to_string(),
+                "must be a number of seconds in [0.01, 3600]",
+            );
         }
         if self.max_plan_time_s == 0.0 {
             return err("max-plan-time-s", "0".into(), "must be positive");

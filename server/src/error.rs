@@ -17,6 +17,16 @@ pub enum ServiceError {
         /// The names there are, comma-separated.
         known: String,
     },
+    /// `MODE_LEARNED` for a gripper the server holds no model for.
+    #[error(
+        "mode: MODE_LEARNED needs a learned model for gripper {gripper:?}, and this server has none ({where_})"
+    )]
+    NoModel {
+        /// The gripper.
+        gripper: String,
+        /// Where models come from, for the message.
+        where_: String,
+    },
     /// The client's deadline had passed (or left no time to plan) when the call arrived.
     #[error("the deadline had already passed when the request arrived")]
     DeadlinePassed,
@@ -59,9 +69,8 @@ pub enum ServiceError {
 impl From<ServiceError> for Status {
     fn from(err: ServiceError) -> Self {
         let code = match &err {
-            ServiceError::Plan(grasp_planner::PlanError::LearnedUnavailable) => {
-                Code::FailedPrecondition
-            }
+            ServiceError::Plan(grasp_planner::PlanError::LearnedUnavailable)
+            | ServiceError::NoModel { .. } => Code::FailedPrecondition,
             ServiceError::Conversion(_) | ServiceError::Plan(_) => Code::InvalidArgument,
             ServiceError::UnknownGripper { .. } => Code::NotFound,
             ServiceError::DeadlinePassed

@@ -49,6 +49,7 @@ pub async fn run(
     config.validate()?;
     let tls = config.tls()?;
     let catalogue = catalogue::Catalogue::load(config.grippers_dir.as_deref())?;
+    let shared = Arc::new(Shared::new(&config, catalogue, open_models(&config)?));
     let grpc_listener = TcpListener::bind(config.listen)
         .await
         .with_context(|| format!("binding --listen {}", config.listen))?;
@@ -59,9 +60,9 @@ pub async fn run(
         grpc: grpc_listener.local_addr()?,
         admin: admin_listener.local_addr()?,
     };
-    tracing::info!(grpc = %bound.grpc, admin = %bound.admin, grippers = %catalogue.names(), plan_slots = config.plan_slots(), tls = config.tls_cert.is_some(), mutual_tls = config.tls_client_ca.is_some(), config = ?config, "grasp-server listening");
+    tracing::info!(grpc = %bound.grpc, admin = %bound.admin, grippers = %shared.catalogue.names(), plan_slots = config.plan_slots(), tls = config.tls_cert.is_some(), mutual_tls = config.tls_client_ca.is_some(), config = ?config, "grasp-server listening");
 
-    let shared = Arc::new(Shared::new(&config, catalogue));
+    spawn_model_watch(&shared, config.models_poll_s);
     let (health, health_service) = tonic_health::server::health_reporter();
     health
         .set_serving::<GraspPlannerServer<GraspService>>()
@@ -175,5 +176,62 @@ pub async fn shutdown_signal() {
     tokio::select! {
         () = ctrl_c => {}
         () = term => {}
+    }
+}
+
+/// The models of `--models-dir`, if given: an unreadable directory stops the start, a file
+/// that fails to load is logged.
+fn open_models(config: &Config) -> anyhow::Result<Option<grasp_learned::ModelRegistry>> {
+    let Some(dir) = &config.models_dir else {
+        return Ok(None);
+    };
+    let (models, report) = grasp_learned::ModelRegistry::open(dir)
+        .with_context(|| format!("--models-dir {}", dir.display()))?;
+    log_models(&report);
+    Ok(Some(models))
+}
+
+/// Logs what a look at `--models-dir` changed; a file that failed to load is an error, and the
+/// gripper's previous model (if any) keeps serving.
+fn log_models(report: &grasp_learned::registry::Refresh) {
+    for name in &report.loaded {
+        tracing::info!(gripper = %name, "learned model loaded");
+    }
+    for name in &report.removed {
+        tracing::info!(gripper = %name, "learned model removed");
+    }
+    for (path, e) in &report.failed {
+        tracing::error!(file = %path.display(), error = %e, "learned model refused; the previous model, if any, keeps serving");
+    }
+}
+
+/// With `--models-dir`, watches it in the background.
+fn spawn_model_watch(shared: &Arc<Shared>, period_s: f64) {
+    if shared.models.is_some() {
+        tokio::spawn(watch_models(shared.clone(), period_s));
+    }
+}
+
+/// Looks at `--models-dir` every `period_s` (on a blocking thread: a load parses a graph).
+async fn watch_models(shared: Arc<Shared>, period_s: f64) {
+    let mut tick = tokio::time::interval(Duration::from_secs_f64(period_s));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tick.tick().await;
+    loop {
+        tick.tick().await;
+        let shared = shared.clone();
+        let report = tokio::task::spawn_blocking(move || {
+            shared
+                .models
+                .as_ref()
+                .map(grasp_learned::ModelRegistry::refresh)
+        })
+        .await;
+        match report {
+            Ok(Some(Ok(report))) => log_models(&report),
+            Ok(Some(Err(e))) => tracing::error!(error = %e, "cannot read --models-dir"),
+            Ok(None) => return,
+            Err(e) => tracing::error!(error = %e, "model refresh failed"),
+        }
     }
 }

@@ -643,7 +643,7 @@ mod tests {
             ("5S", Some(Duration::from_secs(5))),
             ("250m", Some(Duration::from_millis(250))),
             ("1n", Some(Duration::from_nanos(1))),
-            ("2H", Some(Duration::from_secs(7200))),
+            ("2H", Some(Duration::from_hours(2))),
             ("123456789S", None),
             ("S", None),
             ("", None),

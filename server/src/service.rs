@@ -4,7 +4,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
-use grasp_planner::{Cancel, CloudError, Gripper, ObjectSurface, PlanRequest};
+use grasp_planner::{Cancel, CloudError, Gripper, Mode, ObjectSurface, PlanRequest};
 use grasp_proto::v1::{self, grasp_planner_server::GraspPlanner, gripper_ref::Source};
 use grasp_proto::{convert, plan};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
@@ -33,6 +33,8 @@ fn reply_margin(remaining: Duration) -> Duration {
 pub struct Job {
     request: v1::PlanGraspsRequest,
     gripper: Arc<Gripper>,
+    /// The learned explorer's model, when the call plans with it.
+    model: Option<Arc<grasp_learned::Model>>,
     plan: PlanRequest,
     /// When the planner must stop: the client's deadline less the reply margin.
     stop_at: Option<Instant>,
@@ -86,6 +88,8 @@ impl Drop for CancelOnDrop {
 pub struct Shared {
     /// Built-in grippers and those loaded from `--grippers-dir`, by name.
     pub catalogue: Catalogue,
+    /// Learned-explorer models from `--models-dir`, by gripper name.
+    pub models: Option<grasp_learned::ModelRegistry>,
     /// Prometheus registry and the instruments the handlers update.
     pub metrics: Arc<Metrics>,
     /// Set on shutdown: new plans are refused with `UNAVAILABLE`, `/ready` answers 503.
@@ -109,10 +113,15 @@ pub struct Shared {
 impl Shared {
     /// State for `config`.
     #[must_use]
-    pub fn new(config: &Config, catalogue: Catalogue) -> Self {
+    pub fn new(
+        config: &Config,
+        catalogue: Catalogue,
+        models: Option<grasp_learned::ModelRegistry>,
+    ) -> Self {
         let slots = config.plan_slots();
         Self {
             catalogue,
+            models,
             metrics: Arc::new(Metrics::new()),
             draining: AtomicBool::new(false),
             max_points: config.max_points,
@@ -156,6 +165,38 @@ impl Shared {
         }
     }
 
+    /// The model a call plans with: the named catalogue gripper's for `MODE_LEARNED` (an error
+    /// without one) and `MODE_UNSPECIFIED` (none without one); never for `MODE_BASELINE` or
+    /// an inline spec (a model belongs to the catalogue gripper it was trained for).
+    pub fn model_for(
+        &self,
+        r: Option<&v1::GripperRef>,
+        gripper: &Gripper,
+        mode: Mode,
+    ) -> Result<Option<Arc<grasp_learned::Model>>, ServiceError> {
+        let named = matches!(r.and_then(|r| r.source.as_ref()), Some(Source::Name(_)));
+        let model = match (&self.models, named) {
+            (Some(models), true) => models.get(gripper.name()),
+            _ => None,
+        };
+        match mode {
+            Mode::Baseline => Ok(None),
+            Mode::Auto => Ok(model),
+            Mode::Learned => model.map(Some).ok_or_else(|| ServiceError::NoModel {
+                gripper: gripper.name().to_owned(),
+                where_: match (&self.models, named) {
+                    (_, false) => "a gripper sent inline has no model".to_owned(),
+                    (None, true) => "start it with --models-dir".to_owned(),
+                    (Some(m), true) => format!(
+                        "no {}.onnx in --models-dir {}",
+                        gripper.name(),
+                        m.dir().display()
+                    ),
+                },
+            }),
+        }
+    }
+
     /// Checks a planning request's cheap fields, then waits for a plan slot, holding the
     /// place [`crate::admission`] gave the call on its headers.
     pub async fn admit(
@@ -183,6 +224,7 @@ impl Shared {
         // Every value rule, before a slot is taken or the cloud decoded (the budget is
         // tightened to the deadline later, after the request's own was checked).
         plan.validate()?;
+        let model = self.model_for(request.gripper.as_ref(), &gripper, plan.mode)?;
         // Waiting is bounded by the queue length above and by the client's deadline (tonic
         // drops this future when it fires).
         let waiting = Queued::new(&self.metrics);
@@ -198,6 +240,7 @@ impl Shared {
         Ok(Job {
             request,
             gripper,
+            model,
             plan,
             stop_at,
             cancel: Arc::new(Cancel::with_deadline(stop_at)),
@@ -219,6 +262,7 @@ impl Shared {
         let Job {
             request,
             gripper,
+            model,
             mut plan,
             stop_at,
             cancel,
@@ -260,7 +304,16 @@ impl Shared {
             );
         }
         plan.time_budget_s = Some(budget.max(MIN_BUDGET_S));
-        let result = grasp_planner::plan_streaming(&surface, &gripper, &plan, &cancel, on_grasp)?;
+        let (result, mode) = match &model {
+            Some(model) => (
+                grasp_learned::plan_learned(&surface, &gripper, &plan, model, &cancel, on_grasp)?,
+                Mode::Learned,
+            ),
+            None => (
+                grasp_planner::plan_streaming(&surface, &gripper, &plan, &cancel, on_grasp)?,
+                Mode::Baseline,
+            ),
+        };
         self.metrics.isf_runs.inc_by(result.stats.isf_runs as u64);
         self.metrics
             .grasps_returned
@@ -273,6 +326,7 @@ impl Shared {
             prepare_ms = prepare_s * 1e3,
             plan_ms = result.stats.elapsed_s * 1e3,
             stop = ?result.stats.stop,
+            mode = ?mode,
             "planned"
         );
         Ok(plan::to_response(
@@ -280,6 +334,7 @@ impl Shared {
             &decoded.frame_id,
             points,
             prepare_s,
+            mode,
         ))
     }
 }
@@ -405,7 +460,14 @@ impl GraspPlanner for GraspService {
                 .shared
                 .catalogue
                 .iter()
-                .map(|g| convert::gripper_info(g, include_spec))
+                .map(|g| {
+                    let mut info = convert::gripper_info(g, include_spec);
+                    if let Some(model) = self.shared.models.as_ref().and_then(|m| m.get(g.name())) {
+                        info.has_model = true;
+                        info.model_trained_on.clone_from(&model.info().trained_on);
+                    }
+                    info
+                })
                 .collect(),
             default_gripper: DEFAULT_GRIPPER.to_owned(),
         }))

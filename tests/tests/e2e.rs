@@ -168,10 +168,7 @@ async fn check_matches_in_process(server: &Server, cloud: &PointCloud, name: &st
     );
 
     // Through the library: unary, then streaming (each grasp as found, then the same ranking).
-    let client = server
-        .client()
-        .await
-        .with_deadline(Duration::from_secs(300));
+    let client = server.client().await.with_deadline(Duration::from_mins(5));
     let wire = plan_request(&cloud, n as u32, runs as u32, seed);
     let reply = client.plan(wire.clone()).await.expect("PlanGrasps");
     assert_eq!(reply.frame_id, "base");
@@ -757,7 +754,7 @@ async fn thirty_two_clients_at_once_get_answers_or_clean_shedding() {
     }
     let (mut ok, mut shed) = (0, 0);
     for t in tasks {
-        match tokio::time::timeout(Duration::from_secs(60), t)
+        match tokio::time::timeout(Duration::from_mins(1), t)
             .await
             .expect("bounded")
             .expect("task")

@@ -230,18 +230,19 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 );
             } else {
                 println!(
-                    "{:<12} {:>8} {:>8} {:>8} {:>7} {:>7}  description",
-                    "name", "min mm", "max mm", "d0 mm", "fingers", "points"
+                    "{:<12} {:>8} {:>8} {:>8} {:>7} {:>7} {:>5}  description",
+                    "name", "min mm", "max mm", "d0 mm", "fingers", "points", "model"
                 );
                 for g in &reply.grippers {
                     println!(
-                        "{:<12} {:>8.1} {:>8.1} {:>8.1} {:>7} {:>7}  {}",
+                        "{:<12} {:>8.1} {:>8.1} {:>8.1} {:>7} {:>7} {:>5}  {}",
                         g.name,
                         g.d_min_m * 1e3,
                         g.d_max_m * 1e3,
                         g.d0_m * 1e3,
                         g.fingers,
                         g.surface_points,
+                        if g.has_model { "yes" } else { "no" },
                         g.description
                     );
                 }
@@ -352,6 +353,7 @@ fn info_json(g: &v1::GripperInfo) -> serde_json::Value {
     json!({
         "name": g.name, "description": g.description, "d_min_m": g.d_min_m, "d_max_m": g.d_max_m,
         "d0_m": g.d0_m, "fingers": g.fingers, "surface_points": g.surface_points,
+        "has_model": g.has_model, "model_trained_on": g.model_trained_on,
     })
 }
 

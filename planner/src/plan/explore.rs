@@ -102,6 +102,10 @@ fn near_bin_surface(bin: &BinSpec, p: &nalgebra::Point3<f32>) -> bool {
         || y > bin.inner_max_m[1] - MARGIN_M
 }
 
+/// The [`Proposal::source`] of the learned explorer's starts (crate `grasp-learned`), named
+/// here so the wire can count the grasps it found.
+pub const LEARNED_EXPLORER: &str = "learned";
+
 /// One ISF start an explorer proposes.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Proposal {
@@ -313,33 +317,13 @@ impl Bandit {
         let choice = rng.random_range(0.0..1.0);
         let jitter = rng.random_range(-Self::ALIGNED_JITTER_RAD..=Self::ALIGNED_JITTER_RAD);
         let roll = rng.random_range(0.0..std::f64::consts::PI);
-        let g = scene.gripper;
         let random_jaw = about_approach(roll) * any_perpendicular(&approach);
-        let Some(part) = LocalPart::around(scene, anchor, approach, &mut self.seen) else {
-            // Too few points around to read the part: the paper's start, at the anchor.
-            let anchor_point = scene.surface.cloud().points()[anchor].cast::<f64>();
-            let tcp = anchor_point + approach * (0.5 * g.d0_m());
-            return Some(start_at(g, tcp, approach, random_jaw, g.d_max_m()));
-        };
-        if part.edge_on() {
-            return None;
-        }
-        let (across, along) = (part.axis(1), part.axis(0));
-        let first = if choice < Self::ACROSS_FRACTION {
-            about_approach(jitter) * across
-        } else if choice < Self::ACROSS_FRACTION + Self::ALONG_FRACTION {
-            about_approach(jitter) * along
-        } else {
-            random_jaw
-        };
-        // The drawn direction, then the part's two axes: the first the jaw spans.
-        [first, across, along].iter().find_map(|jaw| {
-            let span = part.across(jaw, g.d_max_m())?;
-            (span.extent_m < g.d_max_m()).then(|| {
-                let width =
-                    (span.extent_m + 2.0 * Self::START_MARGIN_M).clamp(g.d_min_m(), g.d_max_m());
-                start_at(g, span.centre, approach, *jaw, width)
-            })
+        start_near(scene, anchor, approach, &mut self.seen, |axes| match axes {
+            Some([_, across]) if choice < Self::ACROSS_FRACTION => about_approach(jitter) * across,
+            Some([along, _]) if choice < Self::ACROSS_FRACTION + Self::ALONG_FRACTION => {
+                about_approach(jitter) * along
+            }
+            _ => random_jaw,
         })
     }
 
@@ -352,12 +336,7 @@ impl Bandit {
         let members = &self.arms[arm].members;
         let mut pick = members[self.rng.random_range(0..members.len())];
         for _ in 1..Self::ANCHOR_TRIES {
-            let p = points[pick].cast::<Real>();
-            let covered = accepted.iter().any(|g| {
-                let d = p - Point3::from(g.scene_from_tool.translation.vector);
-                (d - g.approach * d.dot(&g.approach)).norm() < SameGrasp::DISTANCE_M
-            });
-            if !covered {
+            if !over_known_grasp(&points[pick].cast::<Real>(), accepted) {
                 break;
             }
             pick = members[self.rng.random_range(0..members.len())];
@@ -436,6 +415,56 @@ fn choose_arm(arms: &[Arm], virtual_pulls: &[usize]) -> usize {
         }
     }
     best.0
+}
+
+/// The start policy at cloud point `anchor` for a tool moving along `approach` (unit), shared
+/// by every explorer: it reads the part around the anchor (its smooth segment, `local.rs`) and
+/// puts the jaw along the first of `jaw` (given the part's main and second axes, or `None`
+/// when too few points are around to read a part), the part's second axis and its main axis
+/// that the stroke spans; the TCP at the middle of the part's extent that way, at the height
+/// of its flanks; the jaw [`Bandit::START_MARGIN_M`] wider than that extent on each side.
+/// With no part to read, the start is the paper's: the TCP half the reference width below the
+/// anchor, the jaw fully open, along `jaw(None)`. `None`: the part is wider than the stroke
+/// every way tried, or the anchor is on a face seen edge-on. `seen` is scratch space, all
+/// false between calls.
+pub fn start_near(
+    scene: &Scene<'_>,
+    anchor: usize,
+    approach: Vector3,
+    seen: &mut Vec<bool>,
+    jaw: impl FnOnce(Option<[Vector3; 2]>) -> Vector3,
+) -> Option<IsfStart> {
+    let g = scene.gripper;
+    let Some(part) = LocalPart::around(scene, anchor, approach, seen) else {
+        let anchor_point = scene.surface.cloud().points()[anchor].cast::<f64>();
+        let tcp = anchor_point + approach * (0.5 * g.d0_m());
+        return Some(start_at(g, tcp, approach, jaw(None), g.d_max_m()));
+    };
+    if part.edge_on() {
+        return None;
+    }
+    let (along, across) = (part.axis(0), part.axis(1));
+    let first = jaw(Some([along, across]));
+    // The chosen direction, then the part's two axes: the first the jaw spans.
+    [first, across, along].iter().find_map(|dir| {
+        let span = part.across(dir, g.d_max_m())?;
+        (span.extent_m < g.d_max_m()).then(|| {
+            let width =
+                (span.extent_m + 2.0 * Bandit::START_MARGIN_M).clamp(g.d_min_m(), g.d_max_m());
+            start_at(g, span.centre, approach, *dir, width)
+        })
+    })
+}
+
+/// Whether scene point `p` lies within the same-grasp distance of an accepted grasp's TCP,
+/// measured across that grasp's approach: a start there would most likely converge onto the
+/// same grasp again.
+#[must_use]
+pub fn over_known_grasp(p: &Point3, accepted: &[Grasp]) -> bool {
+    accepted.iter().any(|g| {
+        let d = p - Point3::from(g.scene_from_tool.translation.vector);
+        (d - g.approach * d.dot(&g.approach)).norm() < SameGrasp::DISTANCE_M
+    })
 }
 
 /// An ISF start with the TCP at `tcp`, the gripper's approach axis along `approach` and its

@@ -37,7 +37,10 @@ use crate::gripper::Gripper;
 use crate::isf::ObjectSurface;
 use crate::math::{Pose, Real, Vector3};
 
-pub use explore::{Bandit, Explorer, Feedback, Outcome, Proposal, Regret, Scene, start_at};
+pub use explore::{
+    Bandit, Explorer, Feedback, LEARNED_EXPLORER, Outcome, Proposal, Regret, Scene,
+    over_known_grasp, start_at, start_near,
+};
 pub use request::{
     ApproachConstraint, DEFAULT_BATCH_SIZE, DEFAULT_CLEARANCE_M, MAX_BATCH_SIZE, MAX_CLEARANCE_M,
     MAX_EXECUTION_ANGLE_ERROR_RAD, MAX_EXECUTION_POSITION_ERROR_M, Mode, PLAN_MAX_ISF_ITERATIONS,

@@ -15,8 +15,11 @@ use super::PlanError;
 /// Which explorer chooses where ISF starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Mode {
-    /// k-means clusters and the bandit (the paper's baseline-ISF), [`super::Bandit`].
+    /// The learned explorer when the caller holds a model for the gripper, the baseline
+    /// otherwise (the planner alone holds no model, so [`super::plan`] runs the baseline).
     #[default]
+    Auto,
+    /// k-means clusters and the bandit (the paper's baseline-ISF), [`super::Bandit`].
     Baseline,
     /// The learned region proposer (RCNN-ISF). The planner has none of its own: a caller
     /// that holds a model passes its explorer to [`super::plan_with_explorer`].
@@ -122,7 +125,7 @@ impl Default for PlanRequest {
             bin: None,
             workspace: None,
             robot: None,
-            mode: Mode::Baseline,
+            mode: Mode::Auto,
             clusters: 6,
             pregrasp_offset_m: 0.05,
             clearance_m: DEFAULT_CLEARANCE_M,

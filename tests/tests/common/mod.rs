@@ -27,14 +27,11 @@ pub fn bin_dir() -> &'static Path {
             .to_path_buf();
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let mut cmd = Command::new(cargo);
-        cmd.args([
-            "build",
-            "-p",
-            "grasp-server",
-            "-p",
-            "grasp-client",
-            "--bins",
-        ]);
+        // The whole workspace's binaries and tests: the same feature resolution as
+        // `cargo test --workspace`, so the libraries the tests were built with are reused
+        // and only the binaries themselves are compiled (building two packages alone
+        // resolves features differently and rebuilds most dependencies).
+        cmd.args(["build", "--workspace", "--bins", "--tests"]);
         // The test profile (optimised planner, same target/debug folder) unless the tests
         // themselves run in release.
         if dir.file_name().is_some_and(|n| n == "release") {

@@ -1,0 +1,238 @@
+//! The learned explorer: starts at the peaks of the model's quality map, then the bandit.
+
+use grasp_planner::cancel::Cancel;
+use grasp_planner::math::Real;
+use grasp_planner::plan::{
+    Feedback, Outcome, Proposal, SameGrasp, Scene, over_known_grasp, start_near,
+};
+use grasp_planner::render::render_height_map;
+use grasp_planner::{
+    Bandit, Explorer, Grasp, Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult,
+    plan_with_explorer,
+};
+
+use crate::model::{Maps, Model, ModelError};
+
+/// The [`Proposal::source`] of the learned explorer's starts.
+pub const SOURCE: &str = grasp_planner::plan::LEARNED_EXPLORER;
+
+/// Proposes ISF starts at the model's best pixels, in order of predicted quality, each the
+/// shared start policy ([`start_near`]) at the pixel's highest point with the jaw the model
+/// predicts; falls back to the [`Bandit`] when the peaks run out, fall below
+/// [`LearnedExplorer::MIN_QUALITY`], or [`LearnedExplorer::MISSES_BEFORE_FALLBACK`] learned
+/// starts in a row bring no new grasp. A scene the model cannot read (too large an image, a
+/// runtime error) is planned by the bandit alone; [`LearnedExplorer::model_error`] says why.
+pub struct LearnedExplorer {
+    peaks: Vec<Peak>,
+    next: usize,
+    misses_in_row: usize,
+    fallback: Option<Bandit>,
+    seen: Vec<bool>,
+    error: Option<ModelError>,
+    inference_s: f64,
+}
+
+/// One peak of the quality map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Peak {
+    /// The cloud point at the peak pixel (its highest).
+    pub point: usize,
+    /// The jaw direction, scene frame.
+    pub jaw: grasp_planner::math::Vector3,
+    /// The predicted quality.
+    pub quality: f32,
+}
+
+impl LearnedExplorer {
+    /// Peaks below this predicted quality are not proposed.
+    pub const MIN_QUALITY: f32 = 0.05;
+    /// At most this many peaks are proposed.
+    pub const MAX_PEAKS: usize = 64;
+    /// Learned starts in a row without a new grasp before the bandit takes over.
+    pub const MISSES_BEFORE_FALLBACK: usize = 6;
+    /// Peaks are at least this far apart (non-maximum suppression), metres: the distance two
+    /// grasps count as the same.
+    pub const PEAK_SPACING_M: Real = SameGrasp::DISTANCE_M * 2.0;
+
+    /// Renders the scene's region of interest along the request's approach, runs the model
+    /// and keeps the non-maximum-suppressed peaks.
+    #[must_use]
+    pub fn new(scene: &Scene<'_>, model: &Model) -> Self {
+        let t = std::time::Instant::now();
+        let (peaks, error) = match peaks(scene, model) {
+            Ok(p) => (p, None),
+            Err(e) => (Vec::new(), Some(e)),
+        };
+        Self {
+            peaks,
+            next: 0,
+            misses_in_row: 0,
+            fallback: None,
+            seen: Vec::new(),
+            error,
+            inference_s: t.elapsed().as_secs_f64(),
+        }
+    }
+
+    /// The peaks, best first.
+    #[must_use]
+    pub fn peaks(&self) -> &[Peak] {
+        &self.peaks
+    }
+
+    /// Why the model gave no peaks, if it failed.
+    #[must_use]
+    pub fn model_error(&self) -> Option<&ModelError> {
+        self.error.as_ref()
+    }
+
+    /// Rendering and inference time, seconds.
+    #[must_use]
+    pub fn inference_s(&self) -> f64 {
+        self.inference_s
+    }
+
+    fn learned_done(&self) -> bool {
+        self.next >= self.peaks.len() || self.misses_in_row >= Self::MISSES_BEFORE_FALLBACK
+    }
+}
+
+impl Explorer for LearnedExplorer {
+    fn propose(
+        &mut self,
+        scene: &Scene<'_>,
+        accepted: &[Grasp],
+        count: usize,
+        out: &mut Vec<Proposal>,
+    ) {
+        let start_len = out.len();
+        let approach = scene.request.approach.direction;
+        let points = scene.surface.cloud().points();
+        while out.len() - start_len < count && !self.learned_done() && !scene.out_of_time() {
+            let (k, peak) = (self.next, self.peaks[self.next]);
+            self.next += 1;
+            if over_known_grasp(&points[peak.point].cast::<Real>(), accepted) {
+                continue;
+            }
+            if let Some(start) =
+                start_near(scene, peak.point, approach, &mut self.seen, |_| peak.jaw)
+            {
+                out.push(Proposal {
+                    start,
+                    arm: k,
+                    source: SOURCE,
+                });
+            }
+        }
+        let left = count - (out.len() - start_len);
+        if left > 0 && self.learned_done() {
+            self.fallback
+                .get_or_insert_with(|| Bandit::new(scene))
+                .propose(scene, accepted, left, out);
+        }
+    }
+
+    fn record(&mut self, proposal: &Proposal, feedback: &Feedback<'_>) {
+        if proposal.source == SOURCE {
+            let new_grasp = matches!(feedback.outcome, Outcome::Accepted(_)) && !feedback.duplicate;
+            self.misses_in_row = if new_grasp { 0 } else { self.misses_in_row + 1 };
+        } else if let Some(bandit) = &mut self.fallback {
+            bandit.record(proposal, feedback);
+        }
+    }
+}
+
+/// The model's peaks over the scene's region of interest, best first.
+fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
+    let info = model.info();
+    let map = render_height_map(
+        scene.surface.cloud(),
+        &scene.region,
+        &scene.request.approach.direction,
+        info.pixel_m,
+        crate::input::BORDER_PX,
+    )
+    .map_err(|e| ModelError::Runtime(e.to_string()))?;
+    let maps = model.predict(&map)?;
+    let radius = (LearnedExplorer::PEAK_SPACING_M / info.pixel_m)
+        .ceil()
+        .max(1.0) as i64;
+    Ok(suppress(&maps, radius)
+        .into_iter()
+        .filter(|&cell| map.point[cell] != u32::MAX)
+        .take(LearnedExplorer::MAX_PEAKS)
+        .map(|cell| Peak {
+            point: map.point[cell] as usize,
+            jaw: map.direction_at(f64::from(maps.angle_rad[cell])),
+            quality: maps.quality[cell],
+        })
+        .collect())
+}
+
+/// Greedy non-maximum suppression: pixels at least [`LearnedExplorer::MIN_QUALITY`], best
+/// first, each suppressing the square of `radius` pixels around it.
+fn suppress(maps: &Maps, radius: i64) -> Vec<usize> {
+    let (w, h) = (i64::from(maps.width_px), i64::from(maps.height_px));
+    let mut order: Vec<usize> = (0..maps.quality.len())
+        .filter(|&i| maps.quality[i] >= LearnedExplorer::MIN_QUALITY)
+        .collect();
+    // Ties broken by pixel index: one input, one order.
+    order.sort_by(|&a, &b| maps.quality[b].total_cmp(&maps.quality[a]).then(a.cmp(&b)));
+    let mut taken = vec![false; maps.quality.len()];
+    let mut out = Vec::new();
+    for i in order {
+        if taken[i] {
+            continue;
+        }
+        out.push(i);
+        let (u, v) = (i as i64 % w, i as i64 / w);
+        for y in (v - radius).max(0)..=(v + radius).min(h - 1) {
+            for x in (u - radius).max(0)..=(u + radius).min(w - 1) {
+                taken[(y * w + x) as usize] = true;
+            }
+        }
+    }
+    out
+}
+
+/// Plans with the learned explorer on `model` (see [`grasp_planner::plan_streaming`] for the
+/// rest of the contract).
+pub fn plan_learned(
+    surface: &ObjectSurface,
+    gripper: &Gripper,
+    request: &PlanRequest,
+    model: &Model,
+    cancel: &Cancel,
+    on_grasp: &mut dyn FnMut(&Grasp) -> bool,
+) -> Result<PlanResult, PlanError> {
+    plan_with_explorer(
+        surface,
+        gripper,
+        request,
+        |scene| LearnedExplorer::new(scene, model),
+        cancel,
+        on_grasp,
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn suppression_keeps_the_best_pixel_of_each_neighbourhood() {
+        let mut quality = vec![0.0f32; 10 * 10];
+        quality[2 * 10 + 2] = 0.9;
+        quality[2 * 10 + 3] = 0.8; // next to the best: suppressed
+        quality[7 * 10 + 7] = 0.5;
+        quality[9 * 10] = 0.01; // below the floor
+        let maps = Maps {
+            width_px: 10,
+            height_px: 10,
+            angle_rad: vec![0.0; 100],
+            width_fraction: vec![0.0; 100],
+            quality,
+        };
+        assert_eq!(suppress(&maps, 2), vec![22, 77]);
+    }
+}
