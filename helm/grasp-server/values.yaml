@@ -49,6 +49,8 @@ server:
   drainDelayS: 5
   # -- After the drain delay, seconds in-flight calls get to finish: GRASP_SHUTDOWN_GRACE_S.
   shutdownGraceS: 10
+  # -- Seconds between looks at the models directory for new or replaced models: GRASP_MODELS_POLL_S.
+  modelsPollS: 2
   # -- `json` or `text`: GRASP_LOG_FORMAT.
   logFormat: json
   # -- Log filter, e.g. `info` or `warn,grasp_server=debug`: GRASP_LOG.
@@ -74,6 +76,13 @@ terminationGracePeriodSeconds: null
 # file stops the server at start-up, so a broken catalogue never becomes ready.
 # examples/grippers.yaml holds a working example.
 grippers: {}
+
+# -- Learned-explorer models: a ConfigMap in the release's namespace whose `binaryData` keys
+# are `GRIPPER.onnx` files (from `grasp-train`), mounted at /etc/grasp/models
+# (GRASP_MODELS_DIR) in place of the models shipped in the image. Updating the ConfigMap
+# updates the models without a restart (the kubelet swaps the files atomically); a file that
+# does not load is refused and the previous model keeps serving. "" = the image's models.
+modelsConfigMap: ""
 
 resources:
   requests:

@@ -60,6 +60,7 @@ FULL_VALUES = {
     "dashboard": {"enabled": True, "annotations": {"grafana_folder": "Robotics"}},
     "preStopSleepSeconds": 3,
     "podAnnotations": {"example.com/owner": "robotics"},
+    "modelsConfigMap": "grasp-models",
     "server": {"extraEnv": [{"name": "RUST_BACKTRACE", "value": "1"}],
                "tls": {"secretName": "grasp-tls", "requireClientCert": True}},
 }
@@ -323,6 +324,19 @@ def test_tls_mounts_the_secret_and_probes_readiness_over_http():
     plain = env(render({"server": {"tls": {"secretName": "grasp-tls", "requireClientCert": False}}}))
     assert "GRASP_TLS_CLIENT_CA" not in plain and "GRASP_TLS_CERT" in plain
     assert not any(k.startswith("GRASP_TLS_") for k in env(render()))
+
+
+def test_a_models_config_map_becomes_the_models_directory():
+    docs = render({"modelsConfigMap": "grasp-models", "server": {"modelsPollS": 0.5}})
+    pod = one(docs, "Deployment")["spec"]["template"]["spec"]
+    (mount,) = pod["containers"][0]["volumeMounts"]
+    (volume,) = pod["volumes"]
+    assert mount == {"name": "models", "mountPath": "/etc/grasp/models", "readOnly": True}
+    assert volume == {"name": "models", "configMap": {"name": "grasp-models"}}
+    e = env(docs)
+    assert e["GRASP_MODELS_DIR"] == "/etc/grasp/models" and e["GRASP_MODELS_POLL_S"] == "0.5"
+    # Without one, the image's own models (its GRASP_MODELS_DIR) serve.
+    assert "GRASP_MODELS_DIR" not in env(render())
 
 
 # --- Grippers ---------------------------------------------------------------------------

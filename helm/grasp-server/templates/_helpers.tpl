@@ -77,5 +77,8 @@ must all fit, or the kubelet's SIGKILL cuts in-flight plans short.
 {{/* Where the gripper ConfigMap is mounted (GRASP_GRIPPERS_DIR). */}}
 {{- define "grasp-server.grippersDir" -}}/etc/grasp/grippers{{- end }}
 
+{{/* Where a models ConfigMap is mounted (GRASP_MODELS_DIR; the image's own models live there too). */}}
+{{- define "grasp-server.modelsDir" -}}/etc/grasp/models{{- end }}
+
 {{/* Where the TLS Secret is mounted (GRASP_TLS_CERT, GRASP_TLS_KEY, GRASP_TLS_CLIENT_CA). */}}
 {{- define "grasp-server.tlsDir" -}}/etc/grasp/tls{{- end }}

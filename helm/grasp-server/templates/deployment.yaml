@@ -81,6 +81,12 @@ spec:
               value: {{ $s.drainDelayS | toString | quote }}
             - name: GRASP_SHUTDOWN_GRACE_S
               value: {{ $s.shutdownGraceS | toString | quote }}
+            - name: GRASP_MODELS_POLL_S
+              value: {{ $s.modelsPollS | toString | quote }}
+            {{- if .Values.modelsConfigMap }}
+            - name: GRASP_MODELS_DIR
+              value: {{ include "grasp-server.modelsDir" . | quote }}
+            {{- end }}
             - name: GRASP_LOG_FORMAT
               value: {{ $s.logFormat | quote }}
             - name: GRASP_LOG
@@ -142,11 +148,16 @@ spec:
           {{- end }}
           resources:
             {{- toYaml .Values.resources | nindent 12 }}
-          {{- if or .Values.grippers $s.tls.secretName }}
+          {{- if or .Values.grippers $s.tls.secretName .Values.modelsConfigMap }}
           volumeMounts:
             {{- if .Values.grippers }}
             - name: grippers
               mountPath: {{ include "grasp-server.grippersDir" . }}
+              readOnly: true
+            {{- end }}
+            {{- if .Values.modelsConfigMap }}
+            - name: models
+              mountPath: {{ include "grasp-server.modelsDir" . }}
               readOnly: true
             {{- end }}
             {{- if $s.tls.secretName }}
@@ -155,12 +166,17 @@ spec:
               readOnly: true
             {{- end }}
           {{- end }}
-      {{- if or .Values.grippers $s.tls.secretName }}
+      {{- if or .Values.grippers $s.tls.secretName .Values.modelsConfigMap }}
       volumes:
         {{- if .Values.grippers }}
         - name: grippers
           configMap:
             name: {{ include "grasp-server.fullname" . }}-grippers
+        {{- end }}
+        {{- if .Values.modelsConfigMap }}
+        - name: models
+          configMap:
+            name: {{ .Values.modelsConfigMap }}
         {{- end }}
         {{- if $s.tls.secretName }}
         - name: tls
