@@ -1,26 +1,32 @@
 //! The shipped model of the default gripper, on scenes it was not trained on (seeds below the
-//! dataset's, the benchmark's pins): its top proposals become new grasps far more often than
-//! starts at random anchors, which a random or constant model would not do.
+//! dataset's, the benchmark's pins): its top proposals become new grasps that lift in physics
+//! far more often than starts at random anchors (measured: 21 of 48 against 10 of 48), which
+//! a random or constant model would not do (a constant model's peaks are a raster of the
+//! image, random anchors in effect).
 
 use grasp_bench::planning::{request_for, scene_config};
 use grasp_learned::{LearnedExplorer, Model};
 use grasp_planner::plan::{Feedback, Outcome, Proposal, Scene, start_near};
 use grasp_planner::{Cancel, Explorer, Grasp, ObjectSurface, catalogue, plan_with_explorer};
-use grasp_sim::{Preset, generate_scene};
+use grasp_sim::{LiftParams, Preset, generate_scene, lift_test};
 use rand::{Rng, SeedableRng};
 
 /// Starts proposed, per scene and explorer.
 const STARTS: usize = 16;
-/// The least fraction of the model's starts that must give a new grasp.
-const MIN_LEARNED_RATE: f64 = 0.5;
+/// Held-out heavy scenes (the dataset's seeds start at 1000).
+const SEEDS: [u64; 3] = [3, 5, 7];
+/// The least fraction of the model's starts that must give a new grasp that lifts.
+const MIN_LEARNED_RATE: f64 = 0.35;
 /// How much more often than random starts.
-const MIN_MARGIN: f64 = 0.2;
+const MIN_MARGIN: f64 = 0.15;
 
 /// Runs and new grasps of an explorer's own starts.
-#[derive(Debug, Default, Clone, Copy)]
+#[derive(Debug, Default, Clone)]
 struct Tally {
     runs: usize,
-    new_grasps: usize,
+    new_grasps: Vec<Grasp>,
+    /// Of the new grasps, those that lifted in physics.
+    lifted: usize,
 }
 
 /// Passes on only the starts an explorer proposes itself (not its fallback's) and counts what
@@ -54,8 +60,8 @@ impl<E: Explorer> Explorer for Counting<'_, E> {
 
     fn record(&mut self, proposal: &Proposal, feedback: &Feedback<'_>) {
         self.tally.runs += 1;
-        if matches!(feedback.outcome, Outcome::Accepted(_)) && !feedback.duplicate {
-            self.tally.new_grasps += 1;
+        if let (Outcome::Accepted(g), false) = (feedback.outcome, feedback.duplicate) {
+            self.tally.new_grasps.push((**g).clone());
         }
         self.inner.record(proposal, feedback);
     }
@@ -97,7 +103,7 @@ fn the_shipped_model_proposes_far_better_starts_than_random() {
     assert_eq!(model.info().gripper, "default");
     let gripper = catalogue::builtin("default").expect("built-in");
     let (mut learned, mut random) = (Tally::default(), Tally::default());
-    for seed in [3u64, 5] {
+    for seed in SEEDS {
         let sim = generate_scene(&scene_config(Preset::Heavy, seed, &["pin_d20".to_owned()]))
             .expect("scene");
         let surface = ObjectSurface::new(sim.cloud).expect("surface");
@@ -137,21 +143,28 @@ fn the_shipped_model_proposes_far_better_starts_than_random() {
             &mut |_| true,
         )
         .expect("plans");
+        // What the model was trained to predict: a start that gives a new grasp that lifts.
+        for tally in [&mut learned, &mut random] {
+            for g in tally.new_grasps.drain(..) {
+                let params = LiftParams {
+                    open_width_m: Some(g.open_width_m),
+                    ..LiftParams::default()
+                };
+                let lift = lift_test(&sim.scene, &gripper, &g.scene_from_tool, g.width_m, &params)
+                    .expect("lift test");
+                tally.lifted += usize::from(lift.success);
+            }
+        }
     }
-    let rate = |t: Tally| t.new_grasps as f64 / t.runs.max(1) as f64;
+    let rate = |t: &Tally| t.lifted as f64 / t.runs.max(1) as f64;
+    let (l, r) = (rate(&learned), rate(&random));
     eprintln!(
-        "learned {learned:?} ({:.2}), random {random:?} ({:.2})",
-        rate(learned),
-        rate(random)
+        "learned: {} of {} starts lifted ({l:.2}); random: {} of {} ({r:.2})",
+        learned.lifted, learned.runs, random.lifted, random.runs
     );
+    assert!(learned.runs >= STARTS && random.runs >= STARTS);
     assert!(
-        learned.runs >= STARTS && random.runs >= STARTS,
-        "{learned:?} {random:?}"
-    );
-    assert!(
-        rate(learned) >= MIN_LEARNED_RATE && rate(learned) >= rate(random) + MIN_MARGIN,
-        "learned starts give a new grasp {:.2} of the time, random ones {:.2}",
-        rate(learned),
-        rate(random)
+        l >= MIN_LEARNED_RATE && l >= r + MIN_MARGIN,
+        "learned starts give a grasp that lifts {l:.2} of the time, random ones {r:.2}"
     );
 }
