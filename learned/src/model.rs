@@ -189,7 +189,10 @@ impl Model {
             return Err(ModelError::TooLarge(bytes.len() as u64));
         }
         let info = ModelInfo::from_onnx(bytes)?;
+        // tract only optimises the graph (its fused, vectorised convolutions) when asked; the
+        // plain typed graph runs several times slower.
         let session = ort::session::Session::builder(environment()?)?
+            .with_optimization_level(ort::session::builder::GraphOptimizationLevel::Level3)?
             .with_intra_threads(1)?
             .commit_from_memory(bytes)?;
         Ok(Self {
