@@ -1,6 +1,7 @@
 //! `grasp-bench`: measures the planner and prints the figures (a table, or one JSON object
 //! with `--json`). Every workload is generated from a seed, so runs are comparable.
 
+mod agent;
 mod isf;
 mod load;
 mod plan_cmd;
@@ -33,6 +34,9 @@ enum Command {
     /// goodput, shed latency and peak memory with few and with many clients against few
     /// plan slots.
     Load(load::Args),
+    /// The robot agent picking simulated bins at the simulators' real motion speeds through
+    /// a planning server over loopback: picks per hour, success rate, cycle and plan times.
+    Agent(agent::Args),
     /// One replica process of `serve --replicas` and `load` (serves until stdin closes).
     #[command(hide = true)]
     Replica(replicas::ReplicaArgs),
@@ -44,6 +48,7 @@ fn main() -> anyhow::Result<()> {
         Command::Plan(args) => plan_cmd::run(&args),
         Command::Serve(args) => serve::run(&args),
         Command::Load(args) => load::run(&args),
+        Command::Agent(args) => agent::run(&args),
         Command::Replica(args) => replicas::serve_replica(&args),
     }
 }

@@ -153,7 +153,13 @@ pub fn run_scenario(
             model,
             &grasp_planner::Cancel::new(),
             &mut |_| true,
-        ),
+        )
+        .map(|p| {
+            if let Some(e) = p.model_error {
+                eprintln!("seed {seed}: the model gave no starts ({e}); the bandit planned alone");
+            }
+            p.result
+        }),
         None => plan(&surface, gripper, &request),
     };
     let result = match planned {

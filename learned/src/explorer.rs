@@ -142,17 +142,25 @@ impl Explorer for LearnedExplorer {
     }
 }
 
-/// The model's peaks over the scene's region of interest, best first.
+/// The model's peaks over the scene's region of interest, best first; none when the time is
+/// up before rendering or before inference.
 fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
     let info = model.info();
+    if scene.out_of_time() {
+        return Ok(Vec::new());
+    }
     let map = render_height_map(
         scene.surface.cloud(),
         &scene.region,
         &scene.request.approach.direction,
         info.pixel_m,
         crate::input::BORDER_PX,
+        crate::input::MAX_PIXELS,
     )
-    .map_err(|e| ModelError::Runtime(e.to_string()))?;
+    .map_err(|e| ModelError::Scene(e.to_string()))?;
+    if scene.out_of_time() {
+        return Ok(Vec::new());
+    }
     let maps = model.predict(&map)?;
     let radius = (LearnedExplorer::PEAK_SPACING_M / info.pixel_m)
         .ceil()
@@ -195,6 +203,16 @@ fn suppress(maps: &Maps, radius: i64) -> Vec<usize> {
     out
 }
 
+/// A plan by the learned explorer, and why the model gave no starts when it failed (the plan
+/// was then the bandit's alone).
+#[derive(Debug, Clone, PartialEq)]
+pub struct LearnedPlan {
+    /// The plan.
+    pub result: PlanResult,
+    /// The model's failure on this scene (a region too large for it, an inference error).
+    pub model_error: Option<ModelError>,
+}
+
 /// Plans with the learned explorer on `model` (see [`grasp_planner::plan_streaming`] for the
 /// rest of the contract).
 pub fn plan_learned(
@@ -204,15 +222,24 @@ pub fn plan_learned(
     model: &Model,
     cancel: &Cancel,
     on_grasp: &mut dyn FnMut(&Grasp) -> bool,
-) -> Result<PlanResult, PlanError> {
-    plan_with_explorer(
+) -> Result<LearnedPlan, PlanError> {
+    let mut model_error = None;
+    let result = plan_with_explorer(
         surface,
         gripper,
         request,
-        |scene| LearnedExplorer::new(scene, model),
+        |scene| {
+            let explorer = LearnedExplorer::new(scene, model);
+            model_error = explorer.model_error().cloned();
+            explorer
+        },
         cancel,
         on_grasp,
-    )
+    )?;
+    Ok(LearnedPlan {
+        result,
+        model_error,
+    })
 }
 
 #[cfg(test)]

@@ -18,6 +18,10 @@ pub const CHANNELS: usize = 4;
 /// patches (zero padding beyond the image would differ from the patches' zeros after the
 /// first layer's biases).
 pub const BORDER_PX: u32 = 15;
+/// The most pixels of a height map the network is run on (320 × 320, some six times a heavy
+/// bin at the default gripper's pixel): a larger region is left to the bandit, so that
+/// inference stays a few tens of milliseconds. Training renders under the same limit.
+pub const MAX_PIXELS: u64 = 320 * 320;
 /// Normalised heights are clamped to this magnitude.
 pub const HEIGHT_CLAMP: f32 = 3.0;
 

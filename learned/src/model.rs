@@ -93,7 +93,7 @@ impl ModelInfo {
 }
 
 /// Why a model could not be loaded or run.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ModelError {
     /// The file could not be read.
     #[error("cannot read model file {path}: {reason}")]
@@ -118,6 +118,9 @@ pub enum ModelError {
     /// ort refused the graph or failed to run it.
     #[error("inference runtime: {0}")]
     Runtime(String),
+    /// The scene could not be made into the network's input (a region too large for it).
+    #[error("scene: {0}")]
+    Scene(String),
     /// A model file named for one gripper holds a model trained for another.
     #[error("model file {file}.onnx holds a model trained for gripper {trained_for:?}")]
     WrongGripper {

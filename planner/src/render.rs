@@ -189,9 +189,15 @@ pub enum HeightMapError {
     /// The pixel edge is not a positive finite length.
     #[error("pixel edge {0} m is not a positive length")]
     BadPixel(f64),
-    /// The points span more pixels than [`HeightMap::MAX_PIXELS`].
-    #[error("the points span {0} pixels, more than the limit of {max}", max = HeightMap::MAX_PIXELS)]
-    TooLarge(u64),
+    /// The points span more pixels than the caller's limit (at most
+    /// [`HeightMap::MAX_PIXELS`]).
+    #[error("the points span {pixels} pixels, more than the limit of {max}")]
+    TooLarge {
+        /// Pixels the image would need.
+        pixels: u64,
+        /// The limit.
+        max: u64,
+    },
 }
 
 impl HeightMap {
@@ -227,13 +233,16 @@ impl HeightMap {
 /// Renders the cloud points `indices` into a [`HeightMap`] looking along `approach` (unit),
 /// `pixel_m` per pixel, framed on the points' extent across the approach plus `border_px`
 /// empty pixels each side. The image axes are fixed by the approach alone (the scene's `x`
-/// projected, or `y` when the approach is along `x`), so one scene gives one image.
+/// projected, or `y` when the approach is along `x`), so one scene gives one image. An image
+/// over `max_pixels` (and always one over [`HeightMap::MAX_PIXELS`]) is refused before
+/// anything is allocated.
 pub fn render_height_map(
     cloud: &crate::PointCloud,
     indices: &[usize],
     approach: &crate::math::Vector3,
     pixel_m: f64,
     border_px: u32,
+    max_pixels: u64,
 ) -> Result<HeightMap, HeightMapError> {
     use crate::math::Vector3;
     if indices.is_empty() {
@@ -263,8 +272,12 @@ pub fn render_height_map(
     let border = f64::from(border_px);
     let size = |k: usize| ((hi[k] - lo[k]) / pixel_m).floor() + 1.0 + 2.0 * border;
     let (w, h) = (size(0), size(1));
-    if w * h > HeightMap::MAX_PIXELS as f64 {
-        return Err(HeightMapError::TooLarge((w * h) as u64));
+    let max = max_pixels.min(HeightMap::MAX_PIXELS);
+    if w * h > max as f64 {
+        return Err(HeightMapError::TooLarge {
+            pixels: (w * h) as u64,
+            max,
+        });
     }
     let (w, h) = (w as u32, h as u32);
     let origin = crate::math::Point3::from(
@@ -389,7 +402,8 @@ mod tests {
         ];
         let cloud = crate::PointCloud::new(pts).unwrap();
         let down = Vector3::new(0.0, 0.0, -1.0);
-        let map = render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2).unwrap();
+        let map =
+            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, HeightMap::MAX_PIXELS).unwrap();
         // 20 × 10 mm at 1 mm a pixel, one more for the far edge, two each side (the f32
         // coordinates may fall a hair short of the edge).
         assert!((24..=25).contains(&map.width_px) && (14..=15).contains(&map.height_px));
@@ -401,11 +415,23 @@ mod tests {
         let dir = Vector3::new(0.6, 0.8, 0.0);
         assert!((map.direction_at(map.angle_of(&dir)) - dir).norm() < 1e-12);
         assert!(matches!(
-            render_height_map(&cloud, &[0, 2], &down, 1e-9, 0),
-            Err(HeightMapError::TooLarge(_))
+            render_height_map(&cloud, &[0, 2], &down, 1e-9, 0, u64::MAX),
+            Err(HeightMapError::TooLarge {
+                max: HeightMap::MAX_PIXELS,
+                ..
+            })
         ));
+        // The caller's own limit, below the image's size.
+        let pixels = u64::from(map.width_px * map.height_px);
         assert_eq!(
-            render_height_map(&cloud, &[], &down, 0.001, 0),
+            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, pixels - 1).err(),
+            Some(HeightMapError::TooLarge {
+                pixels,
+                max: pixels - 1
+            })
+        );
+        assert_eq!(
+            render_height_map(&cloud, &[], &down, 0.001, 0, HeightMap::MAX_PIXELS),
             Err(HeightMapError::Empty)
         );
     }

@@ -19,6 +19,7 @@ use grasp_sim::{Bin, Preset};
 use serde::{Deserialize, Serialize};
 
 use crate::gripper::RobotiqModel;
+use crate::gripper::smc::SmcConfig;
 use crate::rmi::sim::motion::Arm;
 use crate::rmi::xyzwpr::JointAngle;
 
@@ -161,15 +162,20 @@ pub enum GripperDriver {
     /// Robotiq 2F-140 on Modbus TCP.
     #[serde(rename = "robotiq_2f140")]
     Robotiq2f140,
+    /// SMC LEHF on a JXC/LECP6 controller, by step data over the robot's digital I/O
+    /// (`[gripper.smc]`).
+    #[serde(rename = "smc_lehf")]
+    SmcLehf,
 }
 
 impl GripperDriver {
-    /// The Robotiq model driven.
+    /// The Robotiq model driven, if a Robotiq.
     #[must_use]
-    pub fn model(self) -> RobotiqModel {
+    pub fn robotiq(self) -> Option<RobotiqModel> {
         match self {
-            Self::Robotiq2f85 => RobotiqModel::TWO_F_85,
-            Self::Robotiq2f140 => RobotiqModel::TWO_F_140,
+            Self::Robotiq2f85 => Some(RobotiqModel::TWO_F_85),
+            Self::Robotiq2f140 => Some(RobotiqModel::TWO_F_140),
+            Self::SmcLehf => None,
         }
     }
 }
@@ -186,8 +192,12 @@ pub struct GripperConfig {
     pub file: Option<PathBuf>,
     /// The driver.
     pub driver: GripperDriver,
-    /// The driver's Modbus TCP address (port 0 with `[sim]`: any free port).
-    pub address: SocketAddr,
+    /// A Robotiq's Modbus TCP address (port 0 with `[sim]`: any free port).
+    #[serde(default)]
+    pub address: Option<SocketAddr>,
+    /// The SMC jaw's wiring to the robot's I/O and its stored steps (with `smc_lehf`).
+    #[serde(default)]
+    pub smc: Option<SmcConfig>,
     /// Modbus unit ID (9 on a Robotiq).
     #[serde(default = "robotiq_unit_id")]
     pub unit_id: u8,
@@ -201,6 +211,18 @@ pub struct GripperConfig {
 
 fn robotiq_unit_id() -> u8 {
     9
+}
+
+impl GripperConfig {
+    /// The widest opening the driver commands, metres.
+    #[must_use]
+    pub fn stroke_m(&self) -> f64 {
+        match (self.driver.robotiq(), &self.smc) {
+            (Some(model), _) => model.stroke_m,
+            (None, Some(smc)) => smc.max_width_m(),
+            (None, None) => 0.0,
+        }
+    }
 }
 
 /// The planning service.
@@ -221,6 +243,15 @@ pub struct ServerConfig {
     /// Clearance of the gripper from the cloud and the bin, metres (absent: the server's).
     #[serde(default)]
     pub clearance_m: Option<f64>,
+    /// Plan over `StreamGrasps` and start moving on the first grasp the arm reaches, the rest
+    /// of the plan arriving meanwhile (default); `false` waits for the ranked result of
+    /// `PlanGrasps`. A stream cut short by the deadline leaves the grasps it sent.
+    #[serde(default = "yes")]
+    pub stream_plans: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// The experience store.
@@ -537,12 +568,44 @@ impl CellConfig {
             _ => {}
         }
         self.planning_gripper()?;
-        if g.address.port() == 0 && self.sim.is_none() {
-            return Err(bad(
-                "gripper.address",
-                g.address,
-                "the gripper's Modbus TCP address; port 0 only with [sim]".into(),
-            ));
+        match (g.driver.robotiq(), g.address, &g.smc) {
+            (Some(_), None, _) => {
+                return Err(bad(
+                    "gripper.address",
+                    "none",
+                    "the Robotiq's Modbus TCP address".into(),
+                ));
+            }
+            (Some(_), Some(address), _) if address.port() == 0 && self.sim.is_none() => {
+                return Err(bad(
+                    "gripper.address",
+                    address,
+                    "the gripper's Modbus TCP address; port 0 only with [sim]".into(),
+                ));
+            }
+            (Some(_), _, Some(_)) => {
+                return Err(bad(
+                    "gripper.smc",
+                    "a table",
+                    "only with driver = \"smc_lehf\"".into(),
+                ));
+            }
+            (None, _, None) => {
+                return Err(bad(
+                    "gripper.smc",
+                    "none",
+                    "the SMC jaw's wiring and steps with driver = \"smc_lehf\"".into(),
+                ));
+            }
+            (None, Some(address), _) => {
+                return Err(bad(
+                    "gripper.address",
+                    address,
+                    "none: the SMC jaw is driven through the robot's I/O".into(),
+                ));
+            }
+            (None, None, Some(smc)) => smc.validate()?,
+            (Some(_), Some(_), None) => {}
         }
         positive("gripper.speed_m_s", g.speed_m_s)?;
         positive("gripper.force_n", g.force_n)?;
@@ -596,10 +659,13 @@ impl CellConfig {
         {
             return Err(bad("sim.time_scale", sim.time_scale, "0 to 1000".into()));
         }
-        for (field, host) in [
-            ("robot.host", self.robot.host.clone()),
-            ("gripper.address", self.gripper.address.ip().to_string()),
-        ] {
+        let hosts = [
+            Some(("robot.host", self.robot.host.clone())),
+            self.gripper
+                .address
+                .map(|a| ("gripper.address", a.ip().to_string())),
+        ];
+        for (field, host) in hosts.into_iter().flatten() {
             let loopback = host
                 .parse::<std::net::IpAddr>()
                 .is_ok_and(|ip| ip.is_loopback());

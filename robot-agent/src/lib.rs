@@ -6,6 +6,7 @@
 //! - [`cell`]: the cell description (TOML), validated before anything moves.
 //! - [`pick`]: the pick loop ([`pick::Agent`]), planning through `grasp-client`.
 //! - [`store`]: the SQLite experience store.
+//! - [`ops`]: the admin port's metrics and readiness.
 //! - [`camera`]: captures in the base frame (file replay, or the sim cameras).
 //! - [`sim_cell`]: the physics cell (`grasp_sim::SimCell`) behind both simulators.
 //! - [`robot`]: the [`robot::Robot`] trait the pick loop drives, and [`robot::Motion`].
@@ -23,6 +24,7 @@
 pub mod camera;
 pub mod cell;
 pub mod gripper;
+pub mod ops;
 pub mod pick;
 pub mod rmi;
 pub mod robot;

@@ -20,6 +20,7 @@
 //! Poses are base frame here; they meet the user frame in `Agent::uframe_from` and
 //! XYZWPR only in the driver.
 
+use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -35,7 +36,9 @@ use crate::camera::Cameras;
 use crate::cell::CellConfig;
 use crate::gripper::driver::Robotiq2fConfig;
 use crate::gripper::robotiq::RegisterMap;
-use crate::gripper::{Gripper, GripperError, JawMove, Robotiq2f};
+use crate::gripper::smc::SmcJaw;
+use crate::gripper::{Gripper, GripperError, GripperState, JawMove, Robotiq2f};
+use crate::ops::{AgentStatus, Phase};
 use crate::rmi::{RmiDriver, RmiError};
 use crate::robot::{Motion, Robot};
 use crate::store::{NewAttempt, Outcome, Store, cloud_hash};
@@ -178,12 +181,97 @@ impl Tally {
 
 /// One plan: what every attempt on it records, and its executable grasps by index.
 struct Plan {
+    /// The request and the grasps known so far (a streamed plan's grow once its stream ends).
     record: NewAttempt,
-    executable: Vec<(usize, Pick)>,
+    /// Executable grasps not yet tried, best first, by index into `record.grasps`.
+    queue: VecDeque<(usize, Pick)>,
+    /// A streamed plan's first reachable grasp: the arm heads for its pre-grasp while the
+    /// rest of the plan arrives.
+    lead: Option<(usize, Pick)>,
+    /// The grasps tried from this plan.
+    tried: Vec<Pose>,
     /// The failure to record when nothing is executable.
     failure: String,
     /// The service did not answer (unreachable, shedding, past the deadline).
     service_failed: bool,
+    /// A streamed plan with a lead: the rest of the stream, read in the background while the
+    /// arm moves (aborted, which cancels the call, when the plan is dropped).
+    rest: Option<tokio::task::JoinHandle<Streamed>>,
+}
+
+/// What a plan's stream gave once it ended: the ranked result, or, when it ended early (a
+/// deadline, a replica lost mid-stream), the grasps it had sent, best score first.
+struct Streamed {
+    grasps: Vec<v1::Grasp>,
+}
+
+impl Plan {
+    /// A plan of `grasps` (best first), none tried yet.
+    fn of(cell: &CellConfig, mut record: NewAttempt, grasps: &[v1::Grasp]) -> Self {
+        let queue = executable(cell, grasps, &[]);
+        record.grasps = grasps_json(grasps);
+        Self {
+            record,
+            failure: format!("no executable grasp among {} planned", grasps.len()),
+            queue,
+            lead: None,
+            tried: Vec::new(),
+            service_failed: false,
+            rest: None,
+        }
+    }
+
+    /// A plan the service did not give.
+    fn failed(record: NewAttempt, why: &dyn std::fmt::Display) -> Self {
+        Self {
+            record,
+            queue: VecDeque::new(),
+            lead: None,
+            tried: Vec::new(),
+            failure: format!("planning failed: {why}"),
+            service_failed: true,
+            rest: None,
+        }
+    }
+
+    /// Whether no grasp of it can be tried.
+    fn is_empty(&self) -> bool {
+        self.queue.is_empty() && self.lead.is_none() && self.rest.is_none()
+    }
+
+    /// Waits for a streamed plan's end: its final ranking (or the grasps sent, when it ended
+    /// early) becomes the plan, less the grasps already tried.
+    async fn finish(&mut self, cell: &CellConfig) {
+        if let Some(rest) = self.rest.take() {
+            // A task that panicked or was aborted leaves the grasps already known.
+            if let Ok(streamed) = rest.await {
+                self.record.grasps = grasps_json(&streamed.grasps);
+                self.queue = executable(cell, &streamed.grasps, &self.tried);
+            }
+        }
+        if let Some(lead) = self.lead.take()
+            && self.queue.is_empty()
+            && !self.tried.iter().any(|t| same_pose(t, &lead.1.grasp))
+        {
+            self.queue.push_back(lead);
+        }
+    }
+
+    /// The next grasp to try, best first (a streamed plan's once its ranking is in).
+    async fn next(&mut self, cell: &CellConfig) -> Option<(usize, Pick)> {
+        self.finish(cell).await;
+        let next = self.queue.pop_front()?;
+        self.tried.push(next.1.grasp);
+        Some(next)
+    }
+}
+
+impl Drop for Plan {
+    fn drop(&mut self) {
+        if let Some(rest) = &self.rest {
+            rest.abort();
+        }
+    }
 }
 
 /// A grasp as the loop uses it: base-frame poses.
@@ -196,44 +284,90 @@ struct Pick {
     open_width_m: f64,
 }
 
+/// The cell's gripper: a Robotiq on its own Modbus TCP connection, or the SMC jaw driven
+/// through the robot's I/O.
+enum Jaw {
+    Robotiq(Robotiq2f),
+    Smc(SmcJaw),
+}
+
+impl Jaw {
+    fn max_width_m(&self) -> f64 {
+        match self {
+            Self::Robotiq(g) => g.max_width_m(),
+            Self::Smc(j) => j.max_width_m(),
+        }
+    }
+}
+
+/// What [`Agent::gripper_call`] asks the gripper.
+#[derive(Debug, Clone, Copy)]
+enum GripperCall {
+    Move(JawMove),
+    State,
+    Activate,
+}
+
 /// The agent: the cell's devices, the planning client and the store.
 pub struct Agent {
     cell: CellConfig,
     rmi_addr: SocketAddr,
     robot: Option<RmiDriver>,
-    gripper: Robotiq2f,
+    gripper: Jaw,
     cameras: Cameras,
     client: GraspClient,
     store: Store,
     stop: Arc<AtomicBool>,
+    status: Arc<AgentStatus>,
+    /// The capture the pick under way started from (reset by each delivery).
+    cycle_from: Option<Instant>,
 }
 
 impl Agent {
-    /// Connects to everything: the controller at `rmi_addr` (initialized, frames set), the
-    /// gripper at `gripper_addr` (activated), the planning service, and the store.
+    /// Connects to everything: the planning service, the controller at `rmi_addr`
+    /// (initialized, frames set), the gripper (a Robotiq at `gripper_addr`, or the SMC jaw on
+    /// the robot's I/O; activated), and the store.
     pub async fn connect(
         cell: CellConfig,
         rmi_addr: SocketAddr,
-        gripper_addr: SocketAddr,
+        gripper_addr: Option<SocketAddr>,
         cameras: Cameras,
     ) -> Result<Self, AgentError> {
         let store = Store::open(&cell.store.path)?;
         let timeout = Duration::from_secs_f64(cell.robot.command_timeout_s);
         let client = connect_client(&cell).await?;
-        let mut gripper = Robotiq2f::connect(
-            Robotiq2fConfig {
-                addr: gripper_addr,
-                unit_id: cell.gripper.unit_id,
-                registers: RegisterMap::TCP,
-                model: cell.gripper.driver.model(),
-            },
-            timeout,
-        )
-        .await?;
-        gripper
-            .activate(Duration::from_secs_f64(cell.gripper.timeout_s))
-            .await?;
-        let robot = open_session(&cell, rmi_addr).await?;
+        let mut robot = open_session(&cell, rmi_addr).await?;
+        let jaw_timeout = Duration::from_secs_f64(cell.gripper.timeout_s);
+        let gripper = match (
+            cell.gripper.driver.robotiq(),
+            gripper_addr,
+            &cell.gripper.smc,
+        ) {
+            (Some(model), Some(addr), _) => {
+                let mut gripper = Robotiq2f::connect(
+                    Robotiq2fConfig {
+                        addr,
+                        unit_id: cell.gripper.unit_id,
+                        registers: RegisterMap::TCP,
+                        model,
+                    },
+                    timeout,
+                )
+                .await?;
+                gripper.activate(jaw_timeout).await?;
+                Jaw::Robotiq(gripper)
+            }
+            (None, _, Some(smc)) => {
+                let mut jaw = SmcJaw::new(smc.clone());
+                jaw.activate(&mut robot, jaw_timeout).await?;
+                Jaw::Smc(jaw)
+            }
+            _ => {
+                return Err(AgentError::Gripper(GripperError::NotActive {
+                    operation: "connecting: no gripper address (a Robotiq) or [gripper.smc] table",
+                }));
+            }
+        };
         Ok(Self {
             cell,
             rmi_addr,
@@ -243,7 +377,15 @@ impl Agent {
             client,
             store,
             stop: Arc::new(AtomicBool::new(false)),
+            status: Arc::new(AgentStatus::new()),
+            cycle_from: None,
         })
+    }
+
+    /// The metrics and phase its admin port serves ([`grasp_ops::router`]).
+    #[must_use]
+    pub fn status(&self) -> Arc<AgentStatus> {
+        self.status.clone()
     }
 
     /// Set it to stop the loop after the pick under way (the arm is parked first).
@@ -265,23 +407,36 @@ impl Agent {
         if let Err(fault) = self.park().await {
             self.recover(&fault).await?;
         }
+        self.status.set_phase(Phase::Picking);
         let stop = loop {
             if self.stop.load(Ordering::Relaxed) {
                 break StopReason::Requested;
             }
             // Capture.
+            self.cycle_from.get_or_insert_with(Instant::now);
             let cloud = match self.cameras.capture() {
                 Ok(cloud) => cloud,
-                Err(e) => break StopReason::Capture(e.to_string()),
+                Err(e) => {
+                    self.status.fault("cameras");
+                    break StopReason::Capture(e.to_string());
+                }
             };
             if bin_is_empty(&self.cell, &cloud) {
                 break StopReason::BinEmpty;
             }
             // Plan.
             tally.plans += 1;
-            let plan = plan(&self.cell, &self.client, &cloud, u64::from(tally.plans)).await;
+            let seed = u64::from(tally.plans);
+            let mut plan = if self.cell.server.stream_plans {
+                plan_streamed(&self.cell, &self.client, &cloud, seed).await
+            } else {
+                plan(&self.cell, &self.client, &cloud, seed).await
+            };
+            if !plan.service_failed {
+                self.status.plan(plan.record.plan_s);
+            }
             // Pick, best executable grasp first; then capture again.
-            if let Some(stop) = self.pick_from(&plan, &mut tally).await? {
+            if let Some(stop) = self.pick_from(&mut plan, &mut tally).await? {
                 break stop;
             }
         };
@@ -289,6 +444,7 @@ impl Agent {
         if let Err(fault) = self.park().await {
             self.recover(&fault).await?;
         }
+        self.status.set_phase(Phase::Stopped(format!("{stop:?}")));
         let summary = Summary {
             picks: tally.picks,
             attempts: tally.attempts,
@@ -306,15 +462,16 @@ impl Agent {
     /// or a fault; `Some` when the loop must stop.
     async fn pick_from(
         &mut self,
-        plan: &Plan,
+        plan: &mut Plan,
         tally: &mut Tally,
     ) -> Result<Option<StopReason>, AgentError> {
         let limits = self.cell.picking;
-        if plan.executable.is_empty() {
+        if plan.is_empty() {
             let id = self.store.begin(&plan.record)?;
             self.store
                 .finish(id, Outcome::Failed, Some(&plan.failure), 0.0, &json!([]))?;
             println!("attempt {id}: failed: {}", plan.failure);
+            self.status.attempt("failed");
             let stop = tally.failed(false, limits.max_failures_in_a_row);
             if plan.service_failed && stop.is_none() {
                 // The client has tried every endpoint: give the service time to come back.
@@ -323,14 +480,41 @@ impl Agent {
             }
             return Ok(stop);
         }
-        for (k, pick) in &plan.executable {
+        loop {
             // Recorded before the arm moves.
-            let id = self.store.begin(&NewAttempt {
-                executed: Some(*k),
-                ..plan.record.clone()
-            })?;
-            let start = Instant::now();
-            let ending = self.execute(pick).await;
+            let (id, k, pick, start, heading) = if let Some((lead_k, lead)) = plan.lead {
+                // A streamed plan: the attempt starts at once, recorded with the grasps sent
+                // so far; the arm heads for the lead's pre-grasp while the ranking comes in,
+                // and the attempt goes on with the best grasp of it.
+                let id = self.store.begin(&NewAttempt {
+                    executed: Some(lead_k),
+                    ..plan.record.clone()
+                })?;
+                let start = Instant::now();
+                let cell = self.cell.clone();
+                let toward = Motion::Joint {
+                    uframe_from_tool: self.uframe_from(&lead.pregrasp),
+                    speed_percent: cell.robot.transit_speed_percent,
+                };
+                let (heading, ()) = tokio::join!(self.move_to(toward), plan.finish(&cell));
+                // The lead stays in the plan when the ranking has nothing better.
+                let (k, pick) = plan.next(&cell).await.unwrap_or((lead_k, lead));
+                self.store.replan(id, &plan.record.grasps, Some(k))?;
+                (id, k, pick, start, heading)
+            } else {
+                let Some((k, pick)) = plan.next(&self.cell).await else {
+                    break;
+                };
+                let id = self.store.begin(&NewAttempt {
+                    executed: Some(k),
+                    ..plan.record.clone()
+                })?;
+                (id, k, pick, Instant::now(), Ok(()))
+            };
+            let ending = match heading {
+                Ok(()) => self.execute(&pick).await,
+                Err(fault) => fault,
+            };
             let execute_s = start.elapsed().as_secs_f64();
             match ending {
                 Ending::Delivered => {
@@ -339,6 +523,10 @@ impl Agent {
                     tally.attempts += 1;
                     tally.picks += 1;
                     tally.in_a_row = 0;
+                    self.status.attempt("success");
+                    if let Some(from) = self.cycle_from.take() {
+                        self.status.cycle(from.elapsed().as_secs_f64());
+                    }
                     println!(
                         "attempt {id}: pick {} delivered (grasp {} of the plan, plan {:.2} s, pick {execute_s:.2} s)",
                         tally.picks,
@@ -352,6 +540,7 @@ impl Agent {
                     self.store
                         .finish(id, Outcome::Failed, Some(&cause), execute_s, &json!([]))?;
                     println!("attempt {id}: failed (grasp {}): {cause}", k + 1);
+                    self.status.attempt("failed");
                     if let Some(stop) = tally.failed(false, limits.max_failures_in_a_row) {
                         return Ok(Some(stop));
                     }
@@ -366,6 +555,8 @@ impl Agent {
                         .finish(id, Outcome::Fault, Some(&cause), execute_s, &faults)?;
                     let stop = tally.failed(true, limits.max_failures_in_a_row);
                     println!("attempt {id}: {cause}; recovering");
+                    self.status.attempt("fault");
+                    self.status.fault(device);
                     self.recover(&cause).await?;
                     return Ok(stop);
                 }
@@ -486,20 +677,50 @@ impl Agent {
             .map_err(|e| fault("robot", e.to_string()))
     }
 
-    async fn jaws(&mut self, jaw_move: JawMove) -> Result<crate::gripper::GripperState, Ending> {
+    async fn jaws(&mut self, jaw_move: JawMove) -> Result<GripperState, Ending> {
         let timeout = self.jaw_timeout();
-        self.gripper
-            .move_jaws(jaw_move, timeout)
+        self.gripper_call(GripperCall::Move(jaw_move), timeout)
             .await
             .map_err(|e| fault("gripper", e.to_string()))
     }
 
-    async fn jaw_state(&mut self) -> Result<crate::gripper::GripperState, Ending> {
+    async fn jaw_state(&mut self) -> Result<GripperState, Ending> {
         let timeout = self.jaw_timeout();
-        self.gripper
-            .state(timeout)
+        self.gripper_call(GripperCall::State, timeout)
             .await
             .map_err(|e| fault("gripper", e.to_string()))
+    }
+
+    /// One gripper call, on the Robotiq's own connection or, for the SMC jaw, over the
+    /// robot's RMI session.
+    async fn gripper_call(
+        &mut self,
+        call: GripperCall,
+        timeout: Duration,
+    ) -> Result<GripperState, GripperError> {
+        match &mut self.gripper {
+            Jaw::Robotiq(g) => match call {
+                GripperCall::Move(m) => g.move_jaws(m, timeout).await,
+                GripperCall::State => g.state(timeout).await,
+                GripperCall::Activate => {
+                    g.activate(timeout).await?;
+                    g.state(timeout).await
+                }
+            },
+            Jaw::Smc(jaw) => {
+                let robot = self.robot.as_mut().ok_or(GripperError::NotActive {
+                    operation: "the SMC jaw (no RMI session)",
+                })?;
+                match call {
+                    GripperCall::Move(m) => jaw.move_jaws(robot, m, timeout).await,
+                    GripperCall::State => jaw.state(robot, timeout).await,
+                    GripperCall::Activate => {
+                        jaw.activate(robot, timeout).await?;
+                        jaw.state(robot, timeout).await
+                    }
+                }
+            }
+        }
     }
 
     /// Home, by joints.
@@ -520,9 +741,14 @@ impl Agent {
     /// if it faulted, the arm home and the jaw open. Fails, leaving everything still, when
     /// any step does.
     async fn recover(&mut self, fault: &str) -> Result<(), AgentError> {
-        let unrecovered = |detail: String| AgentError::Unrecovered {
-            fault: fault.to_owned(),
-            detail,
+        self.status.set_phase(Phase::Recovering);
+        let status = self.status.clone();
+        let unrecovered = |detail: String| {
+            status.set_phase(Phase::Stopped(format!("not recovered: {detail}")));
+            AgentError::Unrecovered {
+                fault: fault.to_owned(),
+                detail,
+            }
         };
         let timeout = self.command_timeout();
         let recovered = match self.robot.as_mut() {
@@ -551,29 +777,25 @@ impl Agent {
             }
         }
         let jaw_timeout = self.jaw_timeout();
-        let state = self.gripper.state(jaw_timeout).await;
+        let state = self.gripper_call(GripperCall::State, jaw_timeout).await;
         if state.is_err() || state.as_ref().is_ok_and(|s| !s.active || s.fault != 0) {
-            self.gripper
-                .activate(jaw_timeout)
+            self.gripper_call(GripperCall::Activate, jaw_timeout)
                 .await
                 .map_err(|e| unrecovered(format!("re-activating the gripper: {e}")))?;
         }
         self.park()
             .await
             .map_err(|e| unrecovered(format!("re-homing: {e}")))?;
-        let open = self.gripper.max_width_m();
-        self.gripper
-            .move_jaws(
-                JawMove {
-                    width_m: open,
-                    speed_m_s: self.cell.gripper.speed_m_s,
-                    force_n: self.cell.gripper.force_n,
-                },
-                jaw_timeout,
-            )
+        let open = JawMove {
+            width_m: self.gripper.max_width_m(),
+            speed_m_s: self.cell.gripper.speed_m_s,
+            force_n: self.cell.gripper.force_n,
+        };
+        self.gripper_call(GripperCall::Move(open), jaw_timeout)
             .await
             .map_err(|e| unrecovered(format!("opening the gripper: {e}")))?;
         println!("recovered: robot re-homed, jaw open");
+        self.status.set_phase(Phase::Picking);
         Ok(())
     }
 }
@@ -611,12 +833,12 @@ pub async fn dry_run(cell: &CellConfig, cameras: &mut Cameras) -> Result<DryRun,
         });
     }
     let plan = plan(cell, &client, &cloud, 1).await;
-    let executable: Vec<usize> = plan.executable.iter().map(|(k, _)| *k).collect();
+    let executable: Vec<usize> = plan.queue.iter().map(|(k, _)| *k).collect();
     Ok(DryRun {
         points: cloud.len(),
         bin_empty: false,
         planned: plan.record.grasps.as_array().map_or(0, Vec::len),
-        failure: executable.is_empty().then_some(plan.failure),
+        failure: executable.is_empty().then(|| plan.failure.clone()),
         executable,
         plan_s: plan.record.plan_s,
     })
@@ -654,39 +876,134 @@ fn bin_is_empty(cell: &CellConfig, cloud: &PointCloud) -> bool {
     inside < cell.picking.empty_below_points
 }
 
-/// Plans on `cloud` (base frame) with `seed`, and checks which grasps the arm reaches.
+/// What every attempt on a plan of `cloud` records, before any grasp is known.
+fn record_of(cell: &CellConfig, cloud: &PointCloud, request: &v1::PlanGraspsRequest) -> NewAttempt {
+    NewAttempt {
+        cloud_hash: cloud_hash(cloud),
+        cloud_points: cloud.len(),
+        request: request_json(cell, request),
+        grasps: json!([]),
+        executed: None,
+        plan_s: 0.0,
+    }
+}
+
+/// Plans on `cloud` (base frame) with `seed` in one call (`PlanGrasps`), and checks which
+/// grasps the arm reaches.
 async fn plan(cell: &CellConfig, client: &GraspClient, cloud: &PointCloud, seed: u64) -> Plan {
     let request = request(cell, cloud, seed);
+    let record = record_of(cell, cloud, &request);
     let start = Instant::now();
-    let planned = client.plan(request.clone()).await;
-    let plan_s = start.elapsed().as_secs_f64();
-    let service_failed = planned.is_err();
-    let (grasps, picks, failure) = match planned {
-        Ok(reply) => {
-            let picks: Vec<Option<Pick>> = reply.grasps.iter().map(|g| pick_of(cell, g)).collect();
-            let failure = format!("no executable grasp among {} planned", picks.len());
-            (grasps_json(&reply.grasps), picks, failure)
-        }
-        Err(e) => (json!([]), Vec::new(), format!("planning failed: {e}")),
+    let planned = client.plan(request).await;
+    let mut plan = match planned {
+        Ok(reply) => Plan::of(cell, record, &reply.grasps),
+        Err(e) => Plan::failed(record, &e),
     };
-    let executable = picks
-        .into_iter()
-        .enumerate()
-        .filter_map(|(k, p)| p.filter(|p| reachable(cell, p)).map(|p| (k, p)))
-        .collect();
-    Plan {
-        record: NewAttempt {
-            cloud_hash: cloud_hash(cloud),
-            cloud_points: cloud.len(),
-            request: request_json(cell, &request),
-            grasps,
-            executed: None,
-            plan_s,
-        },
-        executable,
-        failure,
-        service_failed,
+    plan.record.plan_s = start.elapsed().as_secs_f64();
+    plan
+}
+
+/// Plans on `cloud` with `seed` over `StreamGrasps`, returning as soon as a grasp the arm
+/// reaches arrives: the arm starts on it while the rest of the stream is read in the
+/// background, and the grasps tried after it come from the final ranking. When the stream ends
+/// early (a deadline, a replica lost after its first message) the grasps it sent are the plan,
+/// best score first. `plan_s` is the time until the arm could move.
+async fn plan_streamed(
+    cell: &CellConfig,
+    client: &GraspClient,
+    cloud: &PointCloud,
+    seed: u64,
+) -> Plan {
+    use v1::stream_grasps_response::Event;
+    let request = request(cell, cloud, seed);
+    let record = record_of(cell, cloud, &request);
+    let start = Instant::now();
+    let mut stream = match client.stream(request).await {
+        Ok(stream) => stream,
+        Err(e) => {
+            let mut plan = Plan::failed(record, &e);
+            plan.record.plan_s = start.elapsed().as_secs_f64();
+            return plan;
+        }
+    };
+    let mut sent: Vec<v1::Grasp> = Vec::new();
+    let mut plan = loop {
+        match stream.message().await {
+            Ok(Some(v1::StreamGraspsResponse {
+                event: Some(Event::Grasp(grasp)),
+            })) => {
+                let pick = pick_of(cell, &grasp).filter(|p| reachable(cell, p));
+                sent.push(grasp);
+                if let Some(pick) = pick {
+                    let mut plan = Plan::of(cell, record, &sent);
+                    plan.queue.clear();
+                    plan.lead = Some((sent.len() - 1, pick));
+                    plan.rest = Some(tokio::spawn(read_rest(stream, sent)));
+                    break plan;
+                }
+            }
+            Ok(Some(v1::StreamGraspsResponse {
+                event: Some(Event::Result(reply)),
+            })) => break Plan::of(cell, record, &reply.grasps),
+            Ok(Some(v1::StreamGraspsResponse { event: None })) => {}
+            Ok(None) => break Plan::of(cell, record, &best_first(sent)),
+            Err(status) if sent.is_empty() => break Plan::failed(record, &status.message()),
+            Err(status) => {
+                tracing::warn!(code = ?status.code(), grasps = sent.len(), "the plan's stream ended early; going on with the grasps it sent");
+                break Plan::of(cell, record, &best_first(sent));
+            }
+        }
+    };
+    plan.record.plan_s = start.elapsed().as_secs_f64();
+    plan
+}
+
+/// The rest of a plan's stream: the ranked result, or the grasps sent when it ends early.
+async fn read_rest(mut stream: grasp_client::GraspStream, mut sent: Vec<v1::Grasp>) -> Streamed {
+    use v1::stream_grasps_response::Event;
+    loop {
+        match stream.message().await {
+            Ok(Some(v1::StreamGraspsResponse {
+                event: Some(Event::Grasp(grasp)),
+            })) => sent.push(grasp),
+            Ok(Some(v1::StreamGraspsResponse {
+                event: Some(Event::Result(reply)),
+            })) => {
+                return Streamed {
+                    grasps: reply.grasps,
+                };
+            }
+            Ok(Some(v1::StreamGraspsResponse { event: None })) => {}
+            Ok(None) | Err(_) => {
+                return Streamed {
+                    grasps: best_first(sent),
+                };
+            }
+        }
     }
+}
+
+/// Streamed grasps (in the order found) best score first.
+fn best_first(mut grasps: Vec<v1::Grasp>) -> Vec<v1::Grasp> {
+    grasps.sort_by(|a, b| b.score.total_cmp(&a.score));
+    grasps
+}
+
+/// The grasps of `grasps` the arm reaches, in order, by index, leaving out those `tried`.
+fn executable(cell: &CellConfig, grasps: &[v1::Grasp], tried: &[Pose]) -> VecDeque<(usize, Pick)> {
+    grasps
+        .iter()
+        .enumerate()
+        .filter_map(|(k, g)| pick_of(cell, g).map(|p| (k, p)))
+        .filter(|(_, p)| reachable(cell, p) && !tried.iter().any(|t| same_pose(t, &p.grasp)))
+        .collect()
+}
+
+/// Whether two poses are one (a grasp streamed, then ranked, is sent with the same pose).
+fn same_pose(a: &Pose, b: &Pose) -> bool {
+    const EPS: f64 = 1e-9;
+    (a.translation.vector - b.translation.vector).norm() < EPS
+        && a.rotation.angle_to(&b.rotation) < EPS
 }
 
 /// The plan request for `cloud` (base frame), with `seed`.
@@ -753,6 +1070,7 @@ fn request_json(cell: &CellConfig, request: &v1::PlanGraspsRequest) -> Value {
         "seed": request.seed,
         "clearance_m": request.clearance_m,
         "deadline_s": cell.server.plan_deadline_s,
+        "stream": cell.server.stream_plans,
         "bin": cell.bin,
         "robot": {
             "kind": cell.robot.kind,
@@ -776,7 +1094,7 @@ fn pick_of(cell: &CellConfig, g: &v1::Grasp) -> Option<Pick> {
         pregrasp,
         lift,
         width_m: g.width_m,
-        open_width_m: open_width_m.min(cell.gripper.driver.model().stroke_m),
+        open_width_m: open_width_m.min(cell.gripper.stroke_m()),
     })
 }
 

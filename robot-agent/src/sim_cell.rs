@@ -13,7 +13,8 @@ use grasp_sim::{SceneConfig, SceneError, SimCell, StereoCamera};
 
 use crate::cell::{CellConfig, SimConfig};
 use crate::gripper::sim::{GripperSim, GripperSimConfig, JawPhysics};
-use crate::rmi::sim::{ArmFollower, NumberedFrame, RmiSim, RmiSimConfig};
+use crate::gripper::smc::SmcIoSim;
+use crate::rmi::sim::{ArmFollower, IoDevice, NumberedFrame, RmiSim, RmiSimConfig};
 use crate::rmi::xyzwpr::{JointAngle, Position};
 use crate::simulator::SimError;
 
@@ -81,20 +82,21 @@ pub enum SimCellError {
     Cell(#[from] crate::cell::CellError),
 }
 
-/// The simulated cell and its two simulators, serving until dropped.
+/// The simulated cell and its simulators, serving until dropped.
 pub struct SimulatedCell {
     /// The physics cell.
     pub physics: Arc<PhysicsCell>,
-    /// The RMI simulator.
+    /// The RMI simulator (with the SMC jaw's controller on its I/O for `smc_lehf`).
     pub rmi: RmiSim,
-    /// The gripper simulator.
-    pub gripper: GripperSim,
+    /// The Modbus gripper simulator (a Robotiq driver).
+    pub gripper: Option<GripperSim>,
 }
 
 impl SimulatedCell {
     /// Fills the bin from `sim`, puts the hand at the robot's home, and serves the RMI
-    /// simulator at `robot.host:robot.rmi_port` and the gripper simulator at
-    /// `gripper.address` (port 0: any free one; see [`SimulatedCell::rmi_addr`]).
+    /// simulator at `robot.host:robot.rmi_port` and, for a Robotiq, the gripper simulator at
+    /// `gripper.address` (port 0: any free one; see [`SimulatedCell::rmi_addr`]); an SMC jaw
+    /// is simulated behind the RMI simulator's digital I/O.
     pub async fn start(cell: &CellConfig, sim: &SimConfig) -> Result<Self, SimCellError> {
         let mut scene_config = SceneConfig::new(sim.preset, sim.seed);
         scene_config.bin = cell.bin;
@@ -133,15 +135,23 @@ impl SimulatedCell {
             ..RmiSimConfig::default()
         };
         let follower: Arc<dyn ArmFollower> = physics.clone();
-        let rmi = RmiSim::start_with_follower(rmi_config, Some(follower)).await?;
-        let gripper_config = GripperSimConfig {
-            addr: cell.gripper.address,
-            model: cell.gripper.driver.model(),
-            time_scale: sim.time_scale,
-            ..GripperSimConfig::default()
-        };
         let jaw: Arc<dyn JawPhysics> = physics.clone();
-        let gripper = GripperSim::start_with_physics(gripper_config, Some(jaw)).await?;
+        let io: Option<Arc<dyn IoDevice>> = cell.gripper.smc.as_ref().map(|smc| {
+            Arc::new(SmcIoSim::new(smc.clone(), sim.time_scale, jaw.clone())) as Arc<dyn IoDevice>
+        });
+        let rmi = RmiSim::start_in_cell(rmi_config, Some(follower), io).await?;
+        let gripper = match (cell.gripper.driver.robotiq(), cell.gripper.address) {
+            (Some(model), Some(addr)) => {
+                let gripper_config = GripperSimConfig {
+                    addr,
+                    model,
+                    time_scale: sim.time_scale,
+                    ..GripperSimConfig::default()
+                };
+                Some(GripperSim::start_with_physics(gripper_config, Some(jaw)).await?)
+            }
+            _ => None,
+        };
         Ok(Self {
             physics,
             rmi,
@@ -155,10 +165,10 @@ impl SimulatedCell {
         self.rmi.connect_addr()
     }
 
-    /// Where the gripper simulator serves Modbus TCP.
+    /// Where the gripper simulator serves Modbus TCP (none for an SMC jaw).
     #[must_use]
-    pub fn gripper_addr(&self) -> SocketAddr {
-        self.gripper.addr()
+    pub fn gripper_addr(&self) -> Option<SocketAddr> {
+        self.gripper.as_ref().map(GripperSim::addr)
     }
 }
 

@@ -203,6 +203,25 @@ impl Store {
         }
     }
 
+    /// Updates a started attempt's plan: the grasps known now and the one executed (a streamed
+    /// plan whose ranking came in while the arm was on its way).
+    pub fn replan(
+        &self,
+        id: i64,
+        grasps: &Value,
+        executed: Option<usize>,
+    ) -> Result<(), StoreError> {
+        let changed = self.db.execute(
+            "UPDATE attempts SET grasps = ?2, executed = ?3 WHERE id = ?1 AND outcome = 'started'",
+            params![id, grasps.to_string(), executed.map(|k| k as i64)],
+        )?;
+        if changed == 1 {
+            Ok(())
+        } else {
+            Err(StoreError::NoAttempt(id))
+        }
+    }
+
     /// Every attempt, oldest first.
     pub fn attempts(&self) -> Result<Vec<Attempt>, StoreError> {
         let mut statement = self.db.prepare(

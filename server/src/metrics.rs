@@ -65,6 +65,8 @@ pub struct Metrics {
     pub request_bytes_in_flight: Gauge,
     /// Plans refused by load shedding.
     pub plans_shed: Family<ShedLabels, Counter>,
+    /// Learned plans whose model gave no starts (the bandit planned alone).
+    pub model_failures: Counter,
 }
 
 /// When a call's headers arrived, stamped by [`MetricsLayer`] into the request's extensions
@@ -152,7 +154,13 @@ impl Metrics {
                 reason: (*reason).to_owned(),
             }));
         }
-        registry.register_collector(Box::new(ProcessCollector));
+        let model_failures = Counter::default();
+        registry.register(
+            "grasp_model_failures",
+            "Learned plans whose model gave no starts (the region too large for it, an inference error); the bandit planned them alone",
+            model_failures.clone(),
+        );
+        registry.register_collector(Box::new(grasp_ops::ProcessCollector));
         Self {
             registry,
             handled,
@@ -165,24 +173,21 @@ impl Metrics {
             plans_queued,
             request_bytes_in_flight,
             plans_shed,
+            model_failures,
         }
     }
 
     /// The text exposition (`OpenMetrics`).
     #[must_use]
     pub fn encode(&self) -> String {
-        let mut out = String::new();
-        // Writing to a String cannot fail.
-        let _ = prometheus_client::encoding::text::encode(&mut out, &self.registry);
-        out
+        grasp_ops::encode(&self.registry)
     }
 
     /// The classic Prometheus text format (0.0.4), for scrapers and tools that ask for it
-    /// (`Accept: text/plain`): the `OpenMetrics` exposition with counter families named by
-    /// their `_total` samples, and without `# UNIT` and `# EOF`.
+    /// (`Accept: text/plain`): see [`grasp_ops::openmetrics_to_classic`].
     #[must_use]
     pub fn encode_classic(&self) -> String {
-        openmetrics_to_classic(&self.encode())
+        grasp_ops::openmetrics_to_classic(&self.encode())
     }
 
     /// Counts a shed plan; `reason` is one of [`SHED_REASONS`].
@@ -211,111 +216,6 @@ impl Metrics {
 /// Why a plan may be shed: every slot and queue place taken, the server draining, or the
 /// bodies in flight over `--max-inflight-bytes`.
 pub const SHED_REASONS: &[&str] = &["overloaded", "draining", "request_bytes"];
-
-/// Rewrites an `OpenMetrics` exposition as classic Prometheus text: a counter family `x`
-/// (whose samples are `x_total`) is announced as `x_total`; `# UNIT` and `# EOF` lines go.
-fn openmetrics_to_classic(text: &str) -> String {
-    let counters: std::collections::HashSet<&str> = text
-        .lines()
-        .filter_map(|l| l.strip_prefix("# TYPE "))
-        .filter_map(|l| l.strip_suffix(" counter"))
-        .collect();
-    let mut out = String::with_capacity(text.len());
-    for line in text.lines() {
-        if line.starts_with("# UNIT ") || line == "# EOF" {
-            continue;
-        }
-        let renamed = ["# HELP ", "# TYPE "].iter().find_map(|prefix| {
-            let rest = line.strip_prefix(prefix)?;
-            let (name, tail) = rest.split_once(' ')?;
-            counters
-                .contains(name)
-                .then(|| format!("{prefix}{name}_total {tail}"))
-        });
-        out.push_str(renamed.as_deref().unwrap_or(line));
-        out.push('\n');
-    }
-    out
-}
-
-/// The standard process metrics (`process_*`), read from `/proc/self` at each scrape;
-/// nothing where `/proc` is absent.
-#[derive(Debug)]
-struct ProcessCollector;
-
-impl prometheus_client::collector::Collector for ProcessCollector {
-    fn encode(
-        &self,
-        mut encoder: prometheus_client::encoding::DescriptorEncoder,
-    ) -> Result<(), std::fmt::Error> {
-        use prometheus_client::encoding::EncodeMetric;
-        use prometheus_client::metrics::counter::ConstCounter;
-        use prometheus_client::metrics::gauge::ConstGauge;
-        let Some(p) = process_stats() else {
-            return Ok(());
-        };
-        let cpu = ConstCounter::new(p.cpu_seconds);
-        cpu.encode(encoder.encode_descriptor(
-            "process_cpu_seconds",
-            "User and system CPU time spent, seconds",
-            None,
-            cpu.metric_type(),
-        )?)?;
-        for (name, help, value) in [
-            (
-                "process_resident_memory_bytes",
-                "Resident memory size, bytes",
-                p.resident_bytes,
-            ),
-            (
-                "process_virtual_memory_bytes",
-                "Virtual memory size, bytes",
-                p.virtual_bytes,
-            ),
-            ("process_open_fds", "Open file descriptors", p.open_fds),
-            (
-                "process_start_time_seconds",
-                "Start time of the process since the Unix epoch, seconds",
-                p.start_time_s,
-            ),
-        ] {
-            let g = ConstGauge::new(value);
-            g.encode(encoder.encode_descriptor(name, help, None, g.metric_type())?)?;
-        }
-        Ok(())
-    }
-}
-
-struct ProcessStats {
-    cpu_seconds: f64,
-    resident_bytes: f64,
-    virtual_bytes: f64,
-    open_fds: f64,
-    start_time_s: f64,
-}
-
-/// `/proc/self/stat` fields 14–15 (CPU ticks), 22 (start, ticks after boot), 23 (virtual
-/// bytes), 24 (resident pages); ticks at the usual 100 Hz, pages of 4 KiB (what Linux uses
-/// on the machines this server runs on).
-fn process_stats() -> Option<ProcessStats> {
-    const TICKS_PER_S: f64 = 100.0;
-    const PAGE_BYTES: f64 = 4096.0;
-    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
-    // The command name may hold spaces: fields are counted after its closing parenthesis.
-    let fields: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-    let field = |n: usize| fields.get(n - 3)?.parse::<f64>().ok();
-    let boot_s = std::fs::read_to_string("/proc/stat")
-        .ok()?
-        .lines()
-        .find_map(|l| l.strip_prefix("btime ")?.trim().parse::<f64>().ok())?;
-    Some(ProcessStats {
-        cpu_seconds: (field(14)? + field(15)?) / TICKS_PER_S,
-        resident_bytes: field(24)? * PAGE_BYTES,
-        virtual_bytes: field(23)?,
-        open_fds: std::fs::read_dir("/proc/self/fd").ok()?.count() as f64,
-        start_time_s: boot_s + field(22)? / TICKS_PER_S,
-    })
-}
 
 /// The canonical upper-case name of a status code.
 #[must_use]

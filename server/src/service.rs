@@ -305,10 +305,16 @@ impl Shared {
         }
         plan.time_budget_s = Some(budget.max(MIN_BUDGET_S));
         let (result, mode) = match &model {
-            Some(model) => (
-                grasp_learned::plan_learned(&surface, &gripper, &plan, model, &cancel, on_grasp)?,
-                Mode::Learned,
-            ),
+            Some(model) => {
+                let learned = grasp_learned::plan_learned(
+                    &surface, &gripper, &plan, model, &cancel, on_grasp,
+                )?;
+                if let Some(e) = &learned.model_error {
+                    self.metrics.model_failures.inc();
+                    tracing::warn!(gripper = gripper.name(), error = %e, "the model gave no starts; the bandit planned alone");
+                }
+                (learned.result, Mode::Learned)
+            }
             None => (
                 grasp_planner::plan_streaming(&surface, &gripper, &plan, &cancel, on_grasp)?,
                 Mode::Baseline,

@@ -11,14 +11,14 @@
 
 mod common;
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::io::Write;
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use common::{Server, bin_dir, endless_plan, pin_cloud, plan_request};
+use common::{Server, bin_dir, endless_plan, http_get_accept, pin_cloud, plan_request};
 use grasp_client::{ClientConfig, GraspClient, cloud_file};
 use grasp_planner::{ObjectSurface, PlanRequest, PointCloud};
 use grasp_proto::{convert, v1};
@@ -817,34 +817,6 @@ async fn a_short_deadline_returns_the_grasps_found_by_then() {
         !reply.grasps.is_empty(),
         "the grasps found by the deadline are returned: {stats:?}"
     );
-}
-
-/// `http_get` with an `Accept` header: status, content type and body.
-fn http_get_accept(addr: SocketAddr, path: &str, accept: &str) -> (u16, String, String) {
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2)).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
-    write!(
-        s,
-        "GET {path} HTTP/1.1\r\nHost: {addr}\r\nAccept: {accept}\r\nConnection: close\r\n\r\n"
-    )
-    .unwrap();
-    let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
-    let code = text
-        .split_whitespace()
-        .nth(1)
-        .and_then(|c| c.parse().ok())
-        .unwrap_or(0);
-    let (head, body) = text.split_once("\r\n\r\n").unwrap_or((&text, ""));
-    let content_type = head
-        .lines()
-        .find_map(|l| {
-            l.to_ascii_lowercase()
-                .strip_prefix("content-type: ")
-                .map(str::to_owned)
-        })
-        .unwrap_or_default();
-    (code, content_type, body.to_owned())
 }
 
 /// Polls `/metrics` until `series` (with `labels`) reads `want`, or `limit` passes; the last

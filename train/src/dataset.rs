@@ -141,6 +141,7 @@ impl<'c> Survey<'c> {
             &scene.request.approach.direction,
             pixel_m,
             grasp_learned::input::BORDER_PX,
+            grasp_learned::input::MAX_PIXELS,
         )
         .ok();
         Self {
@@ -271,8 +272,8 @@ fn record_scene(
 ) -> anyhow::Result<SceneRecord> {
     let sim = generate_scene(&scene_config(preset, seed, &config.parts))?;
     let surface = ObjectSurface::new(sim.cloud)?;
-    let mut request = request_for(&sim.scene.bin, usize::MAX / 2, seed);
-    request.max_grasps = 1000;
+    // As many grasps as the runs find: every run's outcome is a label.
+    let mut request = request_for(&sim.scene.bin, config.max_runs, seed);
     request.max_isf_runs = config.max_runs;
     let mut collected = Collected::default();
     match plan_with_explorer(

@@ -23,6 +23,13 @@ struct Args {
     /// connecting to the robot or the gripper).
     #[arg(long)]
     dry_run: bool,
+    /// Where to serve `/metrics`, `/live` and `/ready` (HTTP) while picking.
+    #[arg(
+        long,
+        env = "ROBOT_AGENT_METRICS_LISTEN",
+        default_value = "0.0.0.0:9091"
+    )]
+    metrics_listen: std::net::SocketAddr,
     #[command(subcommand)]
     command: Option<Command>,
 }
@@ -64,7 +71,10 @@ async fn main() -> anyhow::Result<()> {
         let sim = SimulatedCell::start(&cell, sim_config).await?;
         let (rmi, gripper) = (sim.rmi_addr(), sim.gripper_addr());
         let cameras = Cameras::Sim(sim.physics.clone());
-        println!("simulated cell: RMI at {rmi}, gripper at {gripper}");
+        match gripper {
+            Some(gripper) => println!("simulated cell: RMI at {rmi}, gripper at {gripper}"),
+            None => println!("simulated cell: RMI at {rmi}, the SMC jaw on its I/O"),
+        }
         (Some(sim), rmi, gripper, cameras)
     } else {
         let rmi = tokio::net::lookup_host((cell.robot.host.as_str(), cell.robot.rmi_port))
@@ -93,6 +103,11 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     let mut agent = Agent::connect(cell, rmi_addr, gripper_addr, cameras).await?;
+    let admin = tokio::net::TcpListener::bind(args.metrics_listen)
+        .await
+        .with_context(|| format!("binding --metrics-listen {}", args.metrics_listen))?;
+    println!("admin: http://{}/metrics", admin.local_addr()?);
+    tokio::spawn(axum::serve(admin, grasp_ops::router(agent.status())).into_future());
     // SIGTERM or Ctrl-C: finish the pick under way, park, and stop.
     let stop = agent.stop_flag();
     tokio::spawn(async move {

@@ -5,6 +5,7 @@
 pub mod driver;
 pub mod robotiq;
 pub mod sim;
+pub mod smc;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -159,6 +160,14 @@ pub enum GripperError {
         operation: &'static str,
         /// gFLT.
         code: u8,
+    },
+    /// The robot I/O the gripper is wired to failed (the SMC jaw over RMI).
+    #[error("{operation}: robot I/O: {source}")]
+    RobotIo {
+        /// What was being done.
+        operation: &'static str,
+        /// The RMI error.
+        source: crate::rmi::RmiError,
     },
     /// A move before activation.
     #[error("{operation}: the gripper is not activated")]

@@ -47,6 +47,16 @@ pub trait ArmFollower: Send + Sync {
     fn follow(&self, base_from_tool: &[Pose]);
 }
 
+/// What is wired to the simulated controller's digital I/O (a gripper driven by step data,
+/// [`crate::gripper::smc::SmcIoSim`]).
+pub trait IoDevice: Send + Sync {
+    /// Digital output `port` was set to `on` at `now`.
+    fn output(&self, port: u16, on: bool, now: tokio::time::Instant);
+    /// Digital input `port` at `now`, when the device drives it (`None`: the controller's own
+    /// value).
+    fn input(&self, port: u16, now: tokio::time::Instant) -> Option<bool>;
+}
+
 /// A numbered frame (a tool in the flange frame, or a user frame in the world frame).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -249,13 +259,15 @@ pub struct RmiSim {
 impl RmiSim {
     /// Validates `config`, binds both ports and starts serving.
     pub async fn start(config: RmiSimConfig) -> Result<Self, SimError> {
-        Self::start_with_follower(config, None).await
+        Self::start_in_cell(config, None, None).await
     }
 
-    /// [`RmiSim::start`] with `follower` moved along every motion the arm executes.
-    pub async fn start_with_follower(
+    /// [`RmiSim::start`] with `follower` moved along every motion the arm executes, and `io`
+    /// wired to the digital I/O.
+    pub async fn start_in_cell(
         config: RmiSimConfig,
         follower: Option<Arc<dyn ArmFollower>>,
+        io: Option<Arc<dyn IoDevice>>,
     ) -> Result<Self, SimError> {
         config.validate()?;
         let bind = |addr: SocketAddr| async move {
@@ -276,10 +288,7 @@ impl RmiSim {
         })?;
         let shared = Arc::new(Shared {
             idle_timeout: Duration::from_secs_f64(config.idle_timeout_s),
-            controller: Mutex::new(match follower {
-                Some(follower) => Controller::with_follower(config, follower),
-                None => Controller::new(config),
-            }),
+            controller: Mutex::new(Controller::in_cell(config, follower, io)),
             outbox: Mutex::new(Vec::new()),
             wake: Notify::new(),
             busy: AtomicBool::new(false),

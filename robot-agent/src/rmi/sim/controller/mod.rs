@@ -13,7 +13,7 @@ use tokio::time::Instant;
 mod instructions;
 
 use super::motion::{self, Arm};
-use super::{ArmFollower, Faults, RmiSimConfig};
+use super::{ArmFollower, Faults, IoDevice, RmiSimConfig};
 use crate::rmi::ProgramStatus;
 use crate::rmi::wire::{Configuration, Kind, Packet, error_id};
 use crate::rmi::xyzwpr::{JointAngle, Position};
@@ -78,6 +78,16 @@ pub struct Controller {
     dout: BTreeMap<u16, bool>,
     instructions_in_session: u32,
     follower: Option<Follower>,
+    io: Option<Wired>,
+}
+
+/// An [`IoDevice`] for `Debug` output.
+struct Wired(Arc<dyn IoDevice>);
+
+impl std::fmt::Debug for Wired {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("IoDevice")
+    }
 }
 
 /// An [`ArmFollower`] for `Debug` output.
@@ -116,15 +126,21 @@ impl Controller {
             dout: BTreeMap::new(),
             instructions_in_session: 0,
             follower: None,
+            io: None,
         }
     }
 
     /// A controller whose arm moves `follower` along every motion it executes (the
-    /// physics cell).
+    /// physics cell), with `io` wired to its digital I/O.
     #[must_use]
-    pub fn with_follower(config: RmiSimConfig, follower: Arc<dyn ArmFollower>) -> Self {
+    pub fn in_cell(
+        config: RmiSimConfig,
+        follower: Option<Arc<dyn ArmFollower>>,
+        io: Option<Arc<dyn IoDevice>>,
+    ) -> Self {
         Self {
-            follower: Some(Follower(follower)),
+            follower: follower.map(Follower),
+            io: io.map(Wired),
             ..Self::new(config)
         }
     }
@@ -412,9 +428,11 @@ impl Controller {
                 .uint("PortNumber")
                 .and_then(|p| u16::try_from(p).ok())
             {
-                Some(port) => reply(json!({
-                    "PortNumber": port, "PortValue": u8::from(self.din.get(&port).copied().unwrap_or(false)),
-                })),
+                Some(port) => {
+                    let wired = self.io.as_ref().and_then(|io| io.0.input(port, now));
+                    let on = wired.unwrap_or_else(|| self.din.get(&port).copied().unwrap_or(false));
+                    reply(json!({"PortNumber": port, "PortValue": u8::from(on)}))
+                }
                 None => refuse(error_id::INVALID_VALUE),
             },
             "frc_writedout" => {
@@ -429,6 +447,9 @@ impl Controller {
                 match (port, value) {
                     (Some(port), Some(on)) => {
                         self.dout.insert(port, on);
+                        if let Some(io) = &self.io {
+                            io.0.output(port, on, now);
+                        }
                         reply(json!({}))
                     }
                     _ => refuse(error_id::INVALID_VALUE),
