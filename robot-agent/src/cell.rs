@@ -813,6 +813,11 @@ mod tests {
                 Box::new(|c| c.gripper.file = Some("g.toml".into())),
             ),
             ("gripper.force_n", Box::new(|c| c.gripper.force_n = 0.0)),
+            ("gripper.address", Box::new(|c| c.gripper.address = None)),
+            (
+                "gripper.smc",
+                Box::new(|c| c.gripper.driver = GripperDriver::SmcLehf),
+            ),
             ("server.endpoints", Box::new(|c| c.server.endpoints.clear())),
             (
                 "server.plan_deadline_s",

@@ -7,6 +7,8 @@
 //!   re-homes, scans and plans again, and the store holds every attempt exactly once.
 //! - A tool mounted 3 cm shorter than described: the gripper detects no object, the attempt
 //!   is recorded as failed and the plan's next grasp is tried.
+//! - The SMC jaw on the robot's digital I/O (step data over RMI) picks a part, and reports
+//!   no object when its grip step closes on nothing.
 
 #![allow(
     clippy::unwrap_used,
@@ -18,7 +20,7 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 
 use grasp_agent::camera::Cameras;
-use grasp_agent::cell::CellConfig;
+use grasp_agent::cell::{CellConfig, GripperDriver};
 use grasp_agent::pick::{Agent, StopReason, Summary};
 use grasp_agent::rmi::sim::Faults;
 use grasp_agent::sim_cell::SimulatedCell;
@@ -294,4 +296,58 @@ async fn a_planning_service_that_stops_answering_fails_attempts_without_moving()
     }
     assert_eq!(sim.physics.lock().parts_left(), 1);
     agent.close().await.unwrap();
+}
+
+/// The SMC jaw for the default fingertips (10–30 mm): open, nearly open, and the grip.
+const SMC_TABLE: &str = r#"
+step_outputs = [101, 102, 103, 104, 105, 106]
+drive_output = 107
+servo_on_output = 108
+setup_output = 109
+busy_input = 101
+inp_input = 102
+steps = [
+    { number = 0, width_m = 0.030, speed_m_s = 0.05 },
+    { number = 1, width_m = 0.026, speed_m_s = 0.05 },
+    { number = 2, width_m = 0.010, pushing = true, speed_m_s = 0.03, force_n = 28.0 },
+]
+"#;
+
+/// The sim cell with the SMC jaw instead of the Robotiq.
+fn smc_cell(server: &Server, name: &str) -> CellConfig {
+    let mut cell = sim_cell(server, name, Preset::Single, 4);
+    cell.gripper.driver = GripperDriver::SmcLehf;
+    cell.gripper.address = None;
+    cell.gripper.smc = Some(toml::from_str(SMC_TABLE).unwrap());
+    cell.sim.as_mut().unwrap().time_scale = 0.02;
+    cell
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_smc_jaw_on_the_robots_io_picks_a_part() {
+    let server = start_server().await;
+    let (summary, attempts, parts, left) = run(smc_cell(&server, "smc")).await;
+    check_stored_once(&summary, &attempts);
+    assert_eq!(summary.stop, StopReason::BinEmpty, "{summary}");
+    assert_eq!((summary.picks as usize, left), (parts, 0), "{summary}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_smc_grip_on_nothing_is_no_object() {
+    let server = start_server().await;
+    let mut cell = smc_cell(&server, "smc-miss");
+    cell.picking.max_failures_in_a_row = 1;
+    cell.sim.as_mut().unwrap().tool_error_m = [0.0, 0.0, -0.03];
+    let (summary, attempts, parts, left) = run(cell).await;
+    check_stored_once(&summary, &attempts);
+    assert_eq!(summary.stop, StopReason::Failures(1), "{summary}");
+    assert_eq!(left, parts);
+    assert!(
+        attempts[0]
+            .cause
+            .as_deref()
+            .is_some_and(|c| c.contains("no object")),
+        "{:?}",
+        attempts[0].cause
+    );
 }

@@ -188,17 +188,16 @@ impl SmcConfig {
             .fold(0.0, f64::max)
     }
 
-    /// The step for a move to `width_m`: below every positioning step's opening, the pushing
-    /// step whose force is nearest `force_n`; otherwise the narrowest positioning step at
-    /// least that wide (the widest when none is).
+    /// The step for a move to `width_m`: a close (to at most a pushing step's end) is the
+    /// pushing step whose force is nearest `force_n`; an opening is the narrowest positioning
+    /// step at least that wide (the widest when none is).
     #[must_use]
     pub fn step_for(&self, width_m: f64, force_n: f64) -> Option<&SmcStep> {
         let positioning = || self.steps.iter().filter(|s| !s.pushing);
-        let narrowest = positioning()
-            .map(|s| s.width_m)
-            .fold(f64::INFINITY, f64::min);
-        if width_m < narrowest {
-            return self.steps.iter().filter(|s| s.pushing).min_by(|a, b| {
+        let pushing = || self.steps.iter().filter(|s| s.pushing);
+        let grip_end = pushing().map(|s| s.width_m).fold(0.0, f64::max);
+        if width_m <= grip_end + 1e-9 {
+            return pushing().min_by(|a, b| {
                 (a.force_n - force_n)
                     .abs()
                     .total_cmp(&(b.force_n - force_n).abs())
@@ -579,5 +578,63 @@ mod tests {
         let mut t = table();
         t.steps[0].speed_m_s = f64::NAN;
         assert_eq!(field(t), "gripper.smc.steps[0].speed_m_s");
+    }
+
+    /// A part of a fixed width between the fingers, or none.
+    struct Part(Option<f64>);
+
+    impl JawPhysics for Part {
+        fn move_jaws(&self, width_m: f64, _speed_m_s: f64, _force_n: f64) -> Option<f64> {
+            self.0.filter(|w| *w > width_m)
+        }
+        fn holds(&self) -> bool {
+            self.0.is_some()
+        }
+    }
+
+    fn drive(sim: &SmcIoSim, number: u8, now: Instant) {
+        use crate::rmi::sim::IoDevice as _;
+        for (bit, port) in sim.config.step_outputs.iter().enumerate() {
+            sim.output(*port, number >> bit & 1 == 1, now);
+        }
+        sim.output(sim.config.drive_output, true, now);
+        sim.output(sim.config.drive_output, false, now);
+    }
+
+    #[test]
+    fn the_simulated_controller_runs_the_selected_step_for_its_travel_time() {
+        use crate::rmi::sim::IoDevice as _;
+        let t0 = Instant::now();
+        let io = |sim: &SmcIoSim, port: u16, at_s: f64| {
+            sim.input(port, t0 + Duration::from_secs_f64(at_s))
+        };
+        // A 20 mm part, real speed: the grip closes 32 → 20 mm at 20 mm/s, 0.6 s.
+        let sim = SmcIoSim::new(table(), 1.0, Arc::new(Part(Some(0.020))));
+        assert_eq!(io(&sim, 102, 0.0), Some(false), "no step driven yet");
+        drive(&sim, 2, t0);
+        assert_eq!(io(&sim, 101, 0.4), Some(true), "BUSY while closing");
+        assert_eq!(io(&sim, 102, 0.4), Some(false));
+        assert_eq!(io(&sim, 101, 0.7), Some(false));
+        assert_eq!(io(&sim, 102, 0.7), Some(true), "pushing done on the part");
+        assert_eq!(
+            io(&sim, 200, 0.7),
+            None,
+            "other inputs are the controller's"
+        );
+        // Nothing between the fingers: the grip ends with INP off.
+        let sim = SmcIoSim::new(table(), 0.0, Arc::new(Part(None)));
+        drive(&sim, 2, t0);
+        assert_eq!(
+            (io(&sim, 101, 0.0), io(&sim, 102, 0.0)),
+            (Some(false), Some(false))
+        );
+        // A positioning step ends in position; a step number not stored does nothing.
+        drive(&sim, 1, t0);
+        assert_eq!(io(&sim, 102, 0.0), Some(true));
+        drive(&sim, 5, t0);
+        assert_eq!(
+            (io(&sim, 101, 0.0), io(&sim, 102, 0.0)),
+            (Some(false), Some(true))
+        );
     }
 }
