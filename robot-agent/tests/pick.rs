@@ -299,7 +299,7 @@ async fn a_planning_service_that_stops_answering_fails_attempts_without_moving()
 }
 
 /// The SMC jaw for the default fingertips (10–30 mm): open, nearly open, and the grip.
-const SMC_TABLE: &str = r#"
+const SMC_TABLE: &str = r"
 step_outputs = [101, 102, 103, 104, 105, 106]
 drive_output = 107
 servo_on_output = 108
@@ -311,7 +311,7 @@ steps = [
     { number = 1, width_m = 0.026, speed_m_s = 0.05 },
     { number = 2, width_m = 0.010, pushing = true, speed_m_s = 0.03, force_n = 28.0 },
 ]
-"#;
+";
 
 /// The sim cell with the SMC jaw instead of the Robotiq.
 fn smc_cell(server: &Server, name: &str) -> CellConfig {

@@ -89,7 +89,7 @@ async fn a_killed_replica_leaves_the_agent_picking_through_the_other() {
             break (http_get_accept(admin, "/ready", "*/*").0, text);
         }
         assert!(
-            started.elapsed() < Duration::from_secs(120),
+            started.elapsed() < Duration::from_mins(2),
             "no part delivered in 120 s:\n{text}"
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -114,7 +114,7 @@ async fn a_killed_replica_leaves_the_agent_picking_through_the_other() {
     replicas[busy].kill();
     let killed_at = Instant::now();
 
-    let (summary, agent) = tokio::time::timeout(Duration::from_secs(180), picking)
+    let (summary, agent) = tokio::time::timeout(Duration::from_mins(3), picking)
         .await
         .expect("the agent finished within 180 s")
         .unwrap();

@@ -544,7 +544,7 @@ mod tests {
     fn steps_are_chosen_by_width_and_force() {
         let t = table();
         assert!(t.validate().is_ok());
-        assert_eq!(t.max_width_m(), 0.032);
+        assert!((t.max_width_m() - 0.032).abs() < 1e-12);
         assert_eq!(t.step_for(0.0, 28.0).map(|s| s.number), Some(2));
         assert_eq!(t.step_for(0.021, 28.0).map(|s| s.number), Some(1));
         assert_eq!(t.step_for(0.025, 28.0).map(|s| s.number), Some(0));

@@ -200,15 +200,16 @@ pub fn plan_request(
 /// A minimal HTTP/1.1 GET (the admin ports speak HTTP/1.1) with an `Accept` header: status,
 /// content type and body.
 pub fn http_get_accept(addr: SocketAddr, path: &str, accept: &str) -> (u16, String, String) {
-    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2)).unwrap();
-    s.set_read_timeout(Some(Duration::from_secs(5))).unwrap();
+    let mut s = TcpStream::connect_timeout(&addr, Duration::from_secs(2)).expect("connecting");
+    s.set_read_timeout(Some(Duration::from_secs(5)))
+        .expect("setting a timeout");
     write!(
         s,
         "GET {path} HTTP/1.1\r\nHost: {addr}\r\nAccept: {accept}\r\nConnection: close\r\n\r\n"
     )
-    .unwrap();
+    .expect("sending the request");
     let mut text = String::new();
-    s.read_to_string(&mut text).unwrap();
+    s.read_to_string(&mut text).expect("reading the reply");
     let code = text
         .split_whitespace()
         .nth(1)
