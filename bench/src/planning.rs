@@ -4,7 +4,7 @@
 
 use std::time::Instant;
 
-use grasp_planner::math::Pose;
+use grasp_agent::cell::CellConfig;
 use grasp_planner::{
     Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult, PlanStats, PlanStop, RobotModel,
     plan,
@@ -66,15 +66,27 @@ pub struct ScenarioReport {
     pub lift_by_rank: Vec<bool>,
 }
 
-/// Flange to TCP of the cell's gripper, metres (an SMC LEHF20-class jaw and its fingers).
-pub const TOOL_LENGTH_M: f64 = 0.16;
+/// The cell the benchmarks plan for and fill: the example simulated cell
+/// (`robot-agent/examples/sim-cell.toml`), whose robot, tool and bin are the one description
+/// of the cell that the agent, the benchmarks and the training data share.
+///
+/// # Panics
+/// If the example file does not parse (a unit test holds it valid).
+#[must_use]
+pub fn sim_cell() -> &'static CellConfig {
+    static CELL: std::sync::OnceLock<CellConfig> = std::sync::OnceLock::new();
+    CELL.get_or_init(|| {
+        toml::from_str(include_str!("../../robot-agent/examples/sim-cell.toml"))
+            .expect("robot-agent/examples/sim-cell.toml is a valid cell description")
+    })
+}
 
-/// The cell's robot: a FANUC LR Mate 200iD/7L whose base frame is the sim's frame (the bin
-/// 0.3–0.7 m in front of it, its floor at the base's height), the TCP [`TOOL_LENGTH_M`] out
-/// from the flange.
+/// The cell's robot ([`sim_cell`]): a FANUC LR Mate 200iD/7L whose base frame is the sim's
+/// frame (the bin 0.3–0.7 m in front of it, its floor at the base's height), with the cell's
+/// tool.
 #[must_use]
 pub fn cell_robot() -> RobotModel {
-    RobotModel::lr_mate_200id_7l(Pose::identity(), TOOL_LENGTH_M)
+    sim_cell().robot_model()
 }
 
 /// The planning request for a sim scene: the scene's bin declared, the cell's robot must
@@ -106,6 +118,7 @@ pub fn default_parts() -> Vec<String> {
 #[must_use]
 pub fn scene_config(preset: Preset, seed: u64, parts: &[String]) -> SceneConfig {
     let mut config = SceneConfig::new(preset, seed);
+    config.bin = sim_cell().bin;
     if !parts.is_empty() {
         config.templates = parts.to_vec();
     }
@@ -266,4 +279,21 @@ pub fn preset_name(p: Preset) -> &'static str {
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_benchmarks_cell_is_the_valid_example_cell() {
+        let cell = sim_cell();
+        cell.validate().unwrap();
+        // The bin the scenes are filled in and declared to the planner is the cell's.
+        let config = scene_config(Preset::Heavy, 1, &[]);
+        assert_eq!(config.bin, cell.bin);
+        let robot = cell_robot();
+        let tool = robot.flange_from_tool.translation.vector;
+        assert!((tool - nalgebra::Vector3::new(0.0, 0.0, 0.16)).norm() < 1e-12);
+    }
 }

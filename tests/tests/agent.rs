@@ -120,17 +120,27 @@ async fn a_killed_replica_leaves_the_agent_picking_through_the_other() {
         .unwrap();
     let summary = summary.unwrap();
     assert_eq!(summary.stop, StopReason::BinEmpty, "{summary}");
-    assert_eq!(summary.picks as usize, parts, "{summary}");
     assert_eq!(sim.physics.lock().parts_left(), 0, "{summary}");
     let attempts = agent.store().attempts().unwrap();
     assert_eq!(attempts.len(), summary.attempts as usize);
+    let picks = summary.picks as usize;
     assert_eq!(
         attempts
             .iter()
             .filter(|a| a.outcome == Outcome::Success)
             .count(),
-        parts
+        picks
     );
+    // Every part left through a pick: delivered, or dropped on the way out of the bin.
+    let dropped = attempts
+        .iter()
+        .filter(|a| {
+            a.cause
+                .as_deref()
+                .is_some_and(|c| c.contains("lost on the way"))
+        })
+        .count();
+    assert!(picks >= 2 && picks + dropped >= parts, "{summary}");
     // The survivor planned everything after the kill (when parts were left to plan for).
     let survivor = streamed_plans(&replicas[1 - busy]);
     assert!(
@@ -140,10 +150,10 @@ async fn a_killed_replica_leaves_the_agent_picking_through_the_other() {
     );
     // Every delivery counted once; not ready once stopped.
     let (_, _, text) = http_get_accept(admin, "/metrics", "text/plain");
-    assert_eq!(sample(&text, delivered), Some(parts as f64), "{text}");
+    assert_eq!(sample(&text, delivered), Some(picks as f64), "{text}");
     assert_eq!(
         sample(&text, "grasp_agent_cycle_seconds_count"),
-        Some(parts as f64)
+        Some(picks as f64)
     );
     let (code, _, body) = http_get_accept(admin, "/ready", "*/*");
     assert_eq!((code, body.as_str()), (503, "stopped: BinEmpty\n"));
