@@ -97,13 +97,6 @@ pub(crate) fn heavy_requests(
         let sim = generate_scene(&scene_config(Preset::Heavy, seed, &parts))?;
         let bin = sim.scene.bin;
         points.push(sim.cloud.len() as f64);
-        let v = |a: [f64; 3]| {
-            Some(v1::Vec3 {
-                x: a[0],
-                y: a[1],
-                z: a[2],
-            })
-        };
         requests.push(v1::PlanGraspsRequest {
             cloud: Some(convert::encode_cloud(&sim.cloud, "base")),
             gripper: Some(v1::GripperRef {
@@ -111,11 +104,7 @@ pub(crate) fn heavy_requests(
             }),
             max_grasps: n,
             seed,
-            bin: Some(v1::BinSpec {
-                inner_min_m: v(bin.inner_min_m),
-                inner_max_m: v(bin.inner_max_m),
-                wall_thickness_m: bin.wall_thickness_m,
-            }),
+            bin: Some(convert::to_bin_spec(&bin.spec())),
             ..Default::default()
         });
     }

@@ -2,7 +2,8 @@
 //! `/metrics` in the `OpenMetrics` text format, or the classic Prometheus text format (0.0.4)
 //! to a client that asks for `text/plain` (`promtool`, older scrapers); `/live` (the process
 //! answers) and `/ready` (503 with the reason while it should get no work). The standard
-//! `process_*` metrics come from [`ProcessCollector`].
+//! `process_*` metrics come from [`ProcessCollector`]. Both log the same way too:
+//! [`init_logging`].
 
 use std::sync::Arc;
 
@@ -12,6 +13,43 @@ use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::IntoResponse;
 use axum::routing::get;
 use prometheus_client::registry::Registry;
+
+/// Log line format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Text,
+    /// One JSON object per line, for log collectors.
+    Json,
+}
+
+/// Whether `filter` is a log filter (`info`, `warn,grasp_server=debug`).
+#[must_use]
+pub fn is_log_filter(filter: &str) -> bool {
+    filter
+        .parse::<tracing_subscriber::filter::Targets>()
+        .is_ok()
+}
+
+/// Logs to standard error through `filter` (see [`is_log_filter`]) in `format`; colour only
+/// for a person at a terminal, so a log file or collector gets plain text.
+pub fn init_logging(filter: &str, format: LogFormat) -> Result<(), String> {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
+    let filter: tracing_subscriber::filter::Targets = filter
+        .parse()
+        .map_err(|e| format!("log filter {filter:?}: {e}"))?;
+    let registry = tracing_subscriber::registry().with(filter);
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let layer = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi);
+    match format {
+        LogFormat::Json => registry.with(layer.json()).try_init(),
+        LogFormat::Text => registry.with(layer).try_init(),
+    }
+    .map_err(|e| e.to_string())
+}
 
 /// What a process shows on its admin port.
 pub trait Admin: Send + Sync + 'static {

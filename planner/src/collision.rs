@@ -24,8 +24,10 @@ use crate::gripper::{Body, Gripper};
 use crate::kdtree::PointIndex;
 use crate::math::{Point3, Pose, Real, Vector3};
 
-/// A bin declared by the user: an axis-aligned box in the scene frame, open at the top.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// A bin declared by the user: an axis-aligned box in the scene frame, open at the top. In a
+/// file (a cell description's `[bin]`) its fields are spelled as here.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct BinSpec {
     /// Lower corner of the inside; the floor is at `inner_min_m[2]`.
     pub inner_min_m: [Real; 3],

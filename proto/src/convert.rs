@@ -313,6 +313,16 @@ pub fn to_box3(b: &Aabb) -> v1::Box3 {
     }
 }
 
+/// The wire form of a declared bin.
+#[must_use]
+pub fn to_bin_spec(b: &grasp_planner::BinSpec) -> v1::BinSpec {
+    v1::BinSpec {
+        inner_min_m: Some(from_arr(b.inner_min_m)),
+        inner_max_m: Some(from_arr(b.inner_max_m)),
+        wall_thickness_m: b.wall_thickness_m,
+    }
+}
+
 /// Structural conversion of a wire gripper spec (under `field`); `Gripper::new` validates the
 /// values. Unset vectors become zero so that validation names them ("`jaw_axis` must be a unit
 /// vector").

@@ -300,6 +300,17 @@ impl Jaw {
     }
 }
 
+/// An attempt recorded and about to run: its store ID, the grasp's index in the plan's
+/// grasps, the pick, when it started, and how the motion before it went (a streamed plan's
+/// heading).
+struct Begun {
+    id: i64,
+    k: usize,
+    pick: Pick,
+    start: Instant,
+    heading: Result<(), Ending>,
+}
+
 /// What [`Agent::gripper_call`] asks the gripper.
 #[derive(Debug, Clone, Copy)]
 enum GripperCall {
@@ -455,6 +466,7 @@ impl Agent {
             stop,
         };
         println!("summary: {summary}");
+        tracing::info!(picks = summary.picks, attempts = summary.attempts, failures = summary.failures, faults = summary.faults, plans = summary.plans, elapsed_s = summary.elapsed_s, stop = ?summary.stop, "stopped");
         Ok(summary)
     }
 
@@ -471,6 +483,7 @@ impl Agent {
             self.store
                 .finish(id, Outcome::Failed, Some(&plan.failure), 0.0, &json!([]))?;
             println!("attempt {id}: failed: {}", plan.failure);
+            tracing::warn!(attempt = id, outcome = "failed", cause = %plan.failure, plan_s = plan.record.plan_s, "attempt");
             self.status.attempt("failed");
             let stop = tally.failed(false, limits.max_failures_in_a_row);
             if plan.service_failed && stop.is_none() {
@@ -480,37 +493,14 @@ impl Agent {
             }
             return Ok(stop);
         }
-        loop {
-            // Recorded before the arm moves.
-            let (id, k, pick, start, heading) = if let Some((lead_k, lead)) = plan.lead {
-                // A streamed plan: the attempt starts at once, recorded with the grasps sent
-                // so far; the arm heads for the lead's pre-grasp while the ranking comes in,
-                // and the attempt goes on with the best grasp of it.
-                let id = self.store.begin(&NewAttempt {
-                    executed: Some(lead_k),
-                    ..plan.record.clone()
-                })?;
-                let start = Instant::now();
-                let cell = self.cell.clone();
-                let toward = Motion::Joint {
-                    uframe_from_tool: self.uframe_from(&lead.pregrasp),
-                    speed_percent: cell.robot.transit_speed_percent,
-                };
-                let (heading, ()) = tokio::join!(self.move_to(toward), plan.finish(&cell));
-                // The lead stays in the plan when the ranking has nothing better.
-                let (k, pick) = plan.next(&cell).await.unwrap_or((lead_k, lead));
-                self.store.replan(id, &plan.record.grasps, Some(k))?;
-                (id, k, pick, start, heading)
-            } else {
-                let Some((k, pick)) = plan.next(&self.cell).await else {
-                    break;
-                };
-                let id = self.store.begin(&NewAttempt {
-                    executed: Some(k),
-                    ..plan.record.clone()
-                })?;
-                (id, k, pick, Instant::now(), Ok(()))
-            };
+        while let Some(Begun {
+            id,
+            k,
+            pick,
+            start,
+            heading,
+        }) = self.begin_attempt(plan).await?
+        {
             let ending = match heading {
                 Ok(()) => self.execute(&pick).await,
                 Err(fault) => fault,
@@ -533,6 +523,15 @@ impl Agent {
                         k + 1,
                         plan.record.plan_s
                     );
+                    tracing::info!(
+                        attempt = id,
+                        outcome = "success",
+                        grasp = k,
+                        picks = tally.picks,
+                        plan_s = plan.record.plan_s,
+                        execute_s,
+                        "attempt"
+                    );
                     let limit = limits.max_picks > 0 && tally.picks >= limits.max_picks;
                     return Ok(limit.then_some(StopReason::PickLimit));
                 }
@@ -540,6 +539,7 @@ impl Agent {
                     self.store
                         .finish(id, Outcome::Failed, Some(&cause), execute_s, &json!([]))?;
                     println!("attempt {id}: failed (grasp {}): {cause}", k + 1);
+                    tracing::warn!(attempt = id, outcome = "failed", grasp = k, cause = %cause, plan_s = plan.record.plan_s, execute_s, "attempt");
                     self.status.attempt("failed");
                     if let Some(stop) = tally.failed(false, limits.max_failures_in_a_row) {
                         return Ok(Some(stop));
@@ -555,6 +555,7 @@ impl Agent {
                         .finish(id, Outcome::Fault, Some(&cause), execute_s, &faults)?;
                     let stop = tally.failed(true, limits.max_failures_in_a_row);
                     println!("attempt {id}: {cause}; recovering");
+                    tracing::error!(attempt = id, outcome = "fault", grasp = k, device, cause = %cause, execute_s, "attempt");
                     self.status.attempt("fault");
                     self.status.fault(device);
                     self.recover(&cause).await?;
@@ -563,6 +564,50 @@ impl Agent {
             }
         }
         Ok(None)
+    }
+
+    /// Records the plan's next attempt before the arm moves for it; `None` when the plan has
+    /// no grasp left. A streamed plan's first attempt starts at once, recorded with the grasps
+    /// sent so far: the arm heads for the lead's pre-grasp while the ranking comes in, and the
+    /// attempt goes on with the best grasp of it (`heading`: how that motion went).
+    async fn begin_attempt(&mut self, plan: &mut Plan) -> Result<Option<Begun>, AgentError> {
+        let Some((lead_k, lead)) = plan.lead else {
+            let Some((k, pick)) = plan.next(&self.cell).await else {
+                return Ok(None);
+            };
+            let id = self.store.begin(&NewAttempt {
+                executed: Some(k),
+                ..plan.record.clone()
+            })?;
+            return Ok(Some(Begun {
+                id,
+                k,
+                pick,
+                start: Instant::now(),
+                heading: Ok(()),
+            }));
+        };
+        let id = self.store.begin(&NewAttempt {
+            executed: Some(lead_k),
+            ..plan.record.clone()
+        })?;
+        let start = Instant::now();
+        let cell = self.cell.clone();
+        let toward = Motion::Joint {
+            uframe_from_tool: self.uframe_from(&lead.pregrasp),
+            speed_percent: cell.robot.transit_speed_percent,
+        };
+        let (heading, ()) = tokio::join!(self.move_to(toward), plan.finish(&cell));
+        // The lead stays in the plan when the ranking has nothing better.
+        let (k, pick) = plan.next(&cell).await.unwrap_or((lead_k, lead));
+        self.store.replan(id, &plan.record.grasps, Some(k))?;
+        Ok(Some(Begun {
+            id,
+            k,
+            pick,
+            start,
+            heading,
+        }))
     }
 
     /// Ends the sessions: the controller's (`FRC_Abort`, `FRC_Disconnect`).
@@ -1027,24 +1072,13 @@ fn request(cell: &CellConfig, cloud: &PointCloud, seed: u64) -> v1::PlanGraspsRe
         }
     };
     let b = &cell.bin;
-    let v = |a: [f64; 3]| {
-        Some(v1::Vec3 {
-            x: a[0],
-            y: a[1],
-            z: a[2],
-        })
-    };
     v1::PlanGraspsRequest {
         cloud: Some(grasp_proto::convert::encode_cloud(cloud, "base")),
         gripper: Some(gripper),
         max_grasps: cell.server.max_grasps,
         max_isf_runs: cell.server.max_isf_runs,
         seed,
-        bin: Some(v1::BinSpec {
-            inner_min_m: v(b.inner_min_m),
-            inner_max_m: v(b.inner_max_m),
-            wall_thickness_m: b.wall_thickness_m,
-        }),
+        bin: Some(grasp_proto::convert::to_bin_spec(&b.spec())),
         robot: Some(v1::RobotModel {
             kind: v1::RobotKind::FanucLrMate200id7l.into(),
             scene_from_base: Some(grasp_proto::convert::to_pose(&Pose::identity())),

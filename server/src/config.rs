@@ -5,16 +5,8 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use clap::{Parser, ValueEnum};
-
-/// Log line format.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
-pub enum LogFormat {
-    /// Human-readable lines.
-    Text,
-    /// One JSON object per line, for log collectors.
-    Json,
-}
+use clap::Parser;
+pub use grasp_ops::LogFormat;
 
 /// The effective configuration of one server process.
 #[derive(Debug, Clone, Parser)]
@@ -189,11 +181,7 @@ impl Config {
                 "needs --tls-cert and --tls-key: mutual TLS is TLS with client certificates",
             );
         }
-        if self
-            .log
-            .parse::<tracing_subscriber::filter::Targets>()
-            .is_err()
-        {
+        if !grasp_ops::is_log_filter(&self.log) {
             return err(
                 "log",
                 self.log.clone(),

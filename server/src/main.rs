@@ -3,27 +3,13 @@
 //! flags; each has a `GRASP_*` environment variable.
 
 use clap::Parser;
-use grasp_server::config::{Config, LogFormat};
+use grasp_server::config::Config;
 use std::io::Write;
 
 fn main() -> anyhow::Result<()> {
     let config = Config::parse();
     config.validate()?;
-    let filter: tracing_subscriber::filter::Targets = config.log.parse()?;
-    {
-        use tracing_subscriber::layer::SubscriberExt;
-        use tracing_subscriber::util::SubscriberInitExt;
-        let registry = tracing_subscriber::registry().with(filter);
-        // Colour only for a person at a terminal: a log file or collector gets plain text.
-        let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-        let layer = tracing_subscriber::fmt::layer()
-            .with_writer(std::io::stderr)
-            .with_ansi(ansi);
-        match config.log_format {
-            LogFormat::Json => registry.with(layer.json()).init(),
-            LogFormat::Text => registry.with(layer).init(),
-        }
-    }
+    grasp_ops::init_logging(&config.log, config.log_format).map_err(anyhow::Error::msg)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()?;

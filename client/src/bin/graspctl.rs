@@ -11,6 +11,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use grasp_client::{ClientConfig, ClientTls, GraspClient, cloud_file, gripper_arg};
+use grasp_planner::BinSpec;
 use grasp_proto::v1;
 use serde_json::json;
 
@@ -60,6 +61,10 @@ struct Cli {
 }
 
 #[derive(Subcommand)]
+#[expect(
+    clippy::large_enum_variant,
+    reason = "the command line, parsed once per process"
+)]
 enum Command {
     /// Plan grasps on a cloud file (.ply or .pcd, metres) and print them ranked.
     Plan {
@@ -80,8 +85,11 @@ enum Command {
         max_isf_runs: u32,
         /// The bin, so that grasps hitting it are rejected: inner min x,y,z, inner max x,y,z
         /// and wall thickness, metres (7 comma-separated numbers).
-        #[arg(long, value_parser = parse_bin, allow_hyphen_values = true)]
+        #[arg(long, value_parser = parse_bin, allow_hyphen_values = true, conflicts_with = "cell")]
         bin: Option<[f64; 7]>,
+        /// The bin from a robot agent's cell description (its `[bin]`), instead of `--bin`.
+        #[arg(long)]
+        cell: Option<PathBuf>,
         /// Draw the grasps over a top view of the cloud into this PNG.
         #[arg(long)]
         png: Option<PathBuf>,
@@ -175,6 +183,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             seed,
             max_isf_runs,
             bin,
+            cell,
             png,
             frame,
             clearance_mm,
@@ -190,14 +199,16 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                 max_grasps: n,
                 seed,
                 max_isf_runs,
-                bin: bin.map(|b| {
-                    let v = |x, y, z| Some(v1::Vec3 { x, y, z });
-                    v1::BinSpec {
-                        inner_min_m: v(b[0], b[1], b[2]),
-                        inner_max_m: v(b[3], b[4], b[5]),
+                bin: match (bin, cell) {
+                    (Some(b), _) => Some(BinSpec {
+                        inner_min_m: [b[0], b[1], b[2]],
+                        inner_max_m: [b[3], b[4], b[5]],
                         wall_thickness_m: b[6],
-                    }
-                }),
+                    }),
+                    (None, Some(path)) => Some(cell_bin(&path)?),
+                    (None, None) => None,
+                }
+                .map(|b| grasp_proto::convert::to_bin_spec(&b)),
                 clearance_m: clearance_mm.map(|mm| mm * 1e-3),
                 execution_error: (execution_error_mm != 0.0 || execution_error_deg != 0.0).then(
                     || v1::ExecutionError {
@@ -339,6 +350,19 @@ fn validate_file(path: &str, json_out: bool) -> anyhow::Result<ExitCode> {
     })
 }
 
+/// The `[bin]` of a cell description file (the rest of the file is the agent's).
+fn cell_bin(path: &std::path::Path) -> anyhow::Result<BinSpec> {
+    #[derive(serde::Deserialize)]
+    struct Cell {
+        bin: BinSpec,
+    }
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let cell: Cell = toml::from_str(&text)
+        .with_context(|| format!("{}: the cell description's [bin]", path.display()))?;
+    Ok(cell.bin)
+}
+
 fn parse_bin(text: &str) -> Result<[f64; 7], String> {
     let values: Vec<f64> = text
         .split(',')
@@ -435,4 +459,31 @@ fn print_table(r: &v1::PlanGraspsResponse) {
         s.prepare_s * 1e3,
         v1::PlanStop::try_from(s.stop).map_or("UNKNOWN", |x| x.as_str_name())
     );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cell_descriptions_bin_is_read_and_a_missing_one_named() {
+        let example = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../robot-agent/examples/sim-cell.toml"
+        );
+        let bin = cell_bin(std::path::Path::new(example)).unwrap();
+        let want = [0.3, -0.15, 0.0];
+        assert!((0..3).all(|i| (bin.inner_min_m[i] - want[i]).abs() < 1e-12));
+        assert!(bin.validate().is_ok());
+        let dir = std::env::temp_dir().join(format!("graspctl-cell-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("no-bin.toml");
+        std::fs::write(&file, "[robot]\nkind = \"lr_mate_200id_7l\"\n").unwrap();
+        let err = format!("{:#}", cell_bin(&file).unwrap_err());
+        assert!(
+            err.contains("[bin]") && err.contains("missing field `bin`"),
+            "{err}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -23,6 +23,12 @@ struct Args {
     /// connecting to the robot or the gripper).
     #[arg(long)]
     dry_run: bool,
+    /// Log line format (`json`: one object a line, for log collectors).
+    #[arg(long, env = "ROBOT_AGENT_LOG_FORMAT", value_enum, default_value_t = grasp_ops::LogFormat::Text)]
+    log_format: grasp_ops::LogFormat,
+    /// Log filter, e.g. `info` or `warn,grasp_agent=debug`.
+    #[arg(long, env = "ROBOT_AGENT_LOG", default_value = "info")]
+    log: String,
     /// Where to serve `/metrics`, `/live` and `/ready` (HTTP) while picking.
     #[arg(
         long,
@@ -46,11 +52,8 @@ enum Command {
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_max_level(tracing::Level::WARN)
-        .init();
     let args = Args::parse();
+    grasp_ops::init_logging(&args.log, args.log_format).map_err(anyhow::Error::msg)?;
     let cell = CellConfig::load(&args.config)?;
     if let Some(Command::Export { out }) = args.command {
         let store = Store::open(&cell.store.path)?;

@@ -64,6 +64,7 @@ impl Controller {
             to,
             duration: duration.mul_f64(scale),
             blends,
+            linear: packet.name.to_ascii_lowercase().starts_with("frc_linear"),
         });
         self.next_sequence_id += 1;
         None

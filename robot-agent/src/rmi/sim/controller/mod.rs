@@ -29,6 +29,9 @@ struct Queued {
     /// `TermType` CNT or CR: the motion blends into the next, so it is not finished while
     /// it is last in the queue.
     blends: bool,
+    /// A linear motion: the tool moves on the straight line (joint motions interpolate the
+    /// joints).
+    linear: bool,
 }
 
 /// The instruction being executed.
@@ -145,9 +148,15 @@ impl Controller {
         }
     }
 
-    /// The arm is now at `to`: the follower is taken along the joint-interpolated way there.
-    fn arrive(&mut self, to: Joints) {
-        if let Some(follower) = &self.follower {
+    /// The arm is now at `to`: the follower is taken along the way there, the straight line
+    /// for a `linear` motion, else the joint-interpolated way.
+    fn arrive(&mut self, to: Joints, linear: bool) {
+        if let Some(follower) = &self.follower
+            && linear
+        {
+            // The follower moves in small steps between the poses it is given.
+            follower.0.follow(&[self.arm().base_from_tool(&to)]);
+        } else if let Some(follower) = &self.follower {
             let travel = (0..6)
                 .map(|k| (to[k] - self.joints[k]).abs())
                 .fold(0.0, f64::max);
@@ -172,10 +181,24 @@ impl Controller {
                 let total = e.queued.duration.as_secs_f64();
                 let left = remaining(e, now).as_secs_f64();
                 let t = if total > 0.0 { 1.0 - left / total } else { 1.0 };
-                motion::interpolate(&e.from, &e.queued.to, t)
+                let by_joints = motion::interpolate(&e.from, &e.queued.to, t);
+                if e.queued.linear {
+                    let arm = self.arm();
+                    let on_line = arm
+                        .base_from_tool(&e.from)
+                        .lerp_slerp(&arm.base_from_tool(&e.queued.to), t);
+                    arm.solve_near(&on_line, &by_joints).unwrap_or(by_joints)
+                } else {
+                    by_joints
+                }
             }
             None => self.joints,
         }
+    }
+
+    /// Whether the motion executing now is linear.
+    fn moving_linearly(&self) -> bool {
+        self.executing.as_ref().is_some_and(|e| e.queued.linear)
     }
 
     /// The tool pose in the base frame now, with the current tool.
@@ -199,7 +222,7 @@ impl Controller {
     /// the program aborts and `FRC_SystemFault` goes to the client.
     pub fn raise_alarm(&mut self, code: &str, now: Instant) -> Output {
         let sequence_id = self.executing.as_ref().map(|e| e.queued.sequence_id);
-        self.arrive(self.joints(now));
+        self.arrive(self.joints(now), self.moving_linearly());
         self.executing = None;
         self.queue.clear();
         self.alarm = Some(code.to_owned());
@@ -223,7 +246,7 @@ impl Controller {
 
     /// The client went away: RMI stops, like a controller that loses its RMI client.
     pub fn end_session(&mut self, now: Instant) {
-        self.arrive(self.joints(now));
+        self.arrive(self.joints(now), self.moving_linearly());
         self.abort();
     }
 
@@ -273,7 +296,7 @@ impl Controller {
             }
             let done = self.executing.take().map(|e| e.queued);
             if let Some(done) = done {
-                self.arrive(done.to);
+                self.arrive(done.to, done.linear);
                 out.packets.push(json!({
                     "Instruction": done.name, "ErrorID": 0, "SequenceID": done.sequence_id,
                 }));
@@ -337,7 +360,7 @@ impl Controller {
                 if self.program == ProgramStatus::Aborted {
                     return refuse(error_id::NOT_RUNNING);
                 }
-                self.arrive(self.joints(now));
+                self.arrive(self.joints(now), self.moving_linearly());
                 self.abort();
                 reply(json!({}))
             }
