@@ -1,6 +1,6 @@
 //! The shipped model of the default gripper, on scenes it was not trained on (seeds below the
 //! dataset's, the benchmark's pins): its top proposals become new grasps that lift in physics
-//! far more often than starts at random anchors (measured: 21 of 48 against 10 of 48), which
+//! far more often than starts at random anchors (measured: 21 of 48 against 12 of 48), which
 //! a random or constant model would not do (a constant model's peaks are a raster of the
 //! image, random anchors in effect).
 
@@ -82,7 +82,14 @@ impl Explorer for Random {
             }
             let anchor = scene.region[self.rng.random_range(0..scene.region.len())];
             let angle: f64 = self.rng.random_range(0.0..std::f64::consts::PI);
-            let jaw = grasp_planner::math::Vector3::new(angle.cos(), angle.sin(), 0.0);
+            // A direction across the approach, whatever the approach.
+            let u = approach.cross(&grasp_planner::math::Vector3::x());
+            let u = if u.norm() > 1e-6 {
+                u.normalize()
+            } else {
+                approach.cross(&grasp_planner::math::Vector3::y()).normalize()
+            };
+            let jaw = u * angle.cos() + approach.cross(&u) * angle.sin();
             if let Some(start) = start_near(scene, anchor, approach, &mut self.seen, |_| jaw) {
                 out.push(Proposal {
                     start,
