@@ -12,6 +12,7 @@ pub mod admission;
 pub mod catalogue;
 pub mod config;
 pub mod error;
+pub mod memory;
 pub mod metrics;
 pub mod service;
 
@@ -38,6 +39,21 @@ pub struct Bound {
     pub admin: SocketAddr,
 }
 
+/// Binds `--listen` and `--metrics-listen`.
+async fn bind(config: &Config) -> anyhow::Result<(TcpListener, TcpListener, Bound)> {
+    let grpc_listener = TcpListener::bind(config.listen)
+        .await
+        .with_context(|| format!("binding --listen {}", config.listen))?;
+    let admin_listener = TcpListener::bind(config.metrics_listen)
+        .await
+        .with_context(|| format!("binding --metrics-listen {}", config.metrics_listen))?;
+    let bound = Bound {
+        grpc: grpc_listener.local_addr()?,
+        admin: admin_listener.local_addr()?,
+    };
+    Ok((grpc_listener, admin_listener, bound))
+}
+
 /// Validates `config`, binds both ports, reports them through `on_bound`, and serves until
 /// `shutdown` resolves; then health turns `NOT_SERVING`, `/ready` 503, new plans `UNAVAILABLE`,
 /// and after the drain delay in-flight calls get the grace period to finish.
@@ -50,16 +66,7 @@ pub async fn run(
     let tls = config.tls()?;
     let catalogue = catalogue::Catalogue::load(config.grippers_dir.as_deref())?;
     let shared = Arc::new(Shared::new(&config, catalogue, open_models(&config)?));
-    let grpc_listener = TcpListener::bind(config.listen)
-        .await
-        .with_context(|| format!("binding --listen {}", config.listen))?;
-    let admin_listener = TcpListener::bind(config.metrics_listen)
-        .await
-        .with_context(|| format!("binding --metrics-listen {}", config.metrics_listen))?;
-    let bound = Bound {
-        grpc: grpc_listener.local_addr()?,
-        admin: admin_listener.local_addr()?,
-    };
+    let (grpc_listener, admin_listener, bound) = bind(&config).await?;
     tracing::info!(grpc = %bound.grpc, admin = %bound.admin, grippers = %shared.catalogue.names(), plan_slots = config.plan_slots(), tls = config.tls_cert.is_some(), mutual_tls = config.tls_client_ca.is_some(), config = ?config, "grasp-server listening");
 
     spawn_model_watch(&shared, config.models_poll_s);
@@ -81,6 +88,7 @@ pub async fn run(
 
     let admin =
         tokio::spawn(axum::serve(admin_listener, admin::router(shared.clone())).into_future());
+    let trimmer = tokio::spawn(memory::trim_when_idle(shared.clone()));
     on_bound(bound);
 
     // Shutdown, step by step: announce `NOT_SERVING`, keep serving for the drain delay, then
@@ -150,6 +158,7 @@ pub async fn run(
         }
     };
     admin.abort();
+    trimmer.abort();
     tracing::info!("grasp-server stopped");
     result
 }

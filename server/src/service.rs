@@ -49,11 +49,14 @@ struct PlanSlot {
     _admitted: Admitted,
     _slot: OwnedSemaphorePermit,
     metrics: Arc<Metrics>,
+    idle: Arc<tokio::sync::Notify>,
 }
 
 impl Drop for PlanSlot {
     fn drop(&mut self) {
-        self.metrics.plans_in_flight.dec();
+        if self.metrics.plans_in_flight.dec() == 1 {
+            self.idle.notify_one();
+        }
     }
 }
 
@@ -106,6 +109,8 @@ pub struct Shared {
     pub request_bytes: Arc<Semaphore>,
     /// `--max-inflight-bytes`.
     pub max_inflight_bytes: usize,
+    /// Notified when the last running plan ends (the memory trimmer waits on it).
+    pub idle: Arc<tokio::sync::Notify>,
     pub(crate) slots: usize,
     pub(crate) queued: usize,
 }
@@ -130,6 +135,7 @@ impl Shared {
             admission: Arc::new(Semaphore::new(slots + config.max_queued_plans)),
             request_bytes: Arc::new(Semaphore::new(config.max_inflight_bytes)),
             max_inflight_bytes: config.max_inflight_bytes,
+            idle: Arc::new(tokio::sync::Notify::new()),
             slots,
             queued: config.max_queued_plans,
         }
@@ -248,6 +254,7 @@ impl Shared {
                 _admitted: admitted,
                 _slot: slot,
                 metrics: self.metrics.clone(),
+                idle: self.idle.clone(),
             },
         })
     }

@@ -87,7 +87,9 @@ impl Explorer for Random {
             let u = if u.norm() > 1e-6 {
                 u.normalize()
             } else {
-                approach.cross(&grasp_planner::math::Vector3::y()).normalize()
+                approach
+                    .cross(&grasp_planner::math::Vector3::y())
+                    .normalize()
             };
             let jaw = u * angle.cos() + approach.cross(&u) * angle.sin();
             if let Some(start) = start_near(scene, anchor, approach, &mut self.seen, |_| jaw) {
