@@ -32,6 +32,31 @@ pub fn bin_dir() -> &'static Path {
         // and only the binaries themselves are compiled (building two packages alone
         // resolves features differently and rebuilds most dependencies).
         cmd.args(["build", "--workspace", "--bins", "--tests"]);
+        // Without the variables cargo sets for this test process: build scripts that watch
+        // them (ring watches `CARGO_MANIFEST_DIR`) would otherwise see them change and
+        // rebuild ring, rustls, tonic and everything above them, here and again in the next
+        // build from a shell.
+        for (name, _) in std::env::vars_os() {
+            let name = name.to_string_lossy();
+            let set_for_tests = [
+                "CARGO_PKG_",
+                "CARGO_BIN_",
+                "CARGO_CRATE_",
+                "CARGO_MANIFEST_",
+            ]
+            .iter()
+            .any(|prefix| name.starts_with(prefix))
+                || [
+                    "CARGO_PRIMARY_PACKAGE",
+                    "CARGO_TARGET_TMPDIR",
+                    "CARGO_RUSTC_CURRENT_DIR",
+                    "OUT_DIR",
+                ]
+                .contains(&name.as_ref());
+            if set_for_tests {
+                cmd.env_remove(name.as_ref());
+            }
+        }
         // The test profile (optimised planner, same target/debug folder) unless the tests
         // themselves run in release.
         if dir.file_name().is_some_and(|n| n == "release") {
