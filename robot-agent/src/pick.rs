@@ -196,19 +196,26 @@ struct Plan {
     service_failed: bool,
     /// A streamed plan with a lead: the rest of the stream, read in the background while the
     /// arm moves (aborted, which cancels the call, when the plan is dropped).
-    rest: Option<tokio::task::JoinHandle<Streamed>>,
-}
-
-/// What a plan's stream gave once it ended: the ranked result, or, when it ended early (a
-/// deadline, a replica lost mid-stream), the grasps it had sent, best score first.
-struct Streamed {
-    grasps: Vec<v1::Grasp>,
+    /// Its result: the ranked grasps, or, when the stream ended early (a deadline, a replica
+    /// lost mid-stream), the grasps it had sent, best score first.
+    rest: Option<tokio::task::JoinHandle<Vec<v1::Grasp>>>,
 }
 
 impl Plan {
     /// A plan of `grasps` (best first), none tried yet.
-    fn of(cell: &CellConfig, mut record: NewAttempt, grasps: &[v1::Grasp]) -> Self {
-        let queue = executable(cell, grasps, &[]);
+    fn of(cell: &CellConfig, record: NewAttempt, grasps: &[v1::Grasp]) -> Self {
+        Self::with(record, grasps, executable(cell, grasps, &[]))
+    }
+
+    /// A streamed plan whose last grasp sent, `lead`, the arm reaches (the caller sets `rest`
+    /// to the task that reads the stream on).
+    fn leading(record: NewAttempt, sent: &[v1::Grasp], lead: Pick) -> Self {
+        let mut plan = Self::with(record, sent, VecDeque::new());
+        plan.lead = Some((sent.len() - 1, lead));
+        plan
+    }
+
+    fn with(mut record: NewAttempt, grasps: &[v1::Grasp], queue: VecDeque<(usize, Pick)>) -> Self {
         record.grasps = grasps_json(grasps);
         Self {
             record,
@@ -244,9 +251,9 @@ impl Plan {
     async fn finish(&mut self, cell: &CellConfig) {
         if let Some(rest) = self.rest.take() {
             // A task that panicked or was aborted leaves the grasps already known.
-            if let Ok(streamed) = rest.await {
-                self.record.grasps = grasps_json(&streamed.grasps);
-                self.queue = executable(cell, &streamed.grasps, &self.tried);
+            if let Ok(grasps) = rest.await {
+                self.record.grasps = grasps_json(&grasps);
+                self.queue = executable(cell, &grasps, &self.tried);
             }
         }
         if let Some(lead) = self.lead.take()
@@ -980,9 +987,7 @@ async fn plan_streamed(
                 let pick = pick_of(cell, &grasp).filter(|p| reachable(cell, p));
                 sent.push(grasp);
                 if let Some(pick) = pick {
-                    let mut plan = Plan::of(cell, record, &sent);
-                    plan.queue.clear();
-                    plan.lead = Some((sent.len() - 1, pick));
+                    let mut plan = Plan::leading(record, &sent, pick);
                     plan.rest = Some(tokio::spawn(read_rest(stream, sent)));
                     break plan;
                 }
@@ -1004,7 +1009,10 @@ async fn plan_streamed(
 }
 
 /// The rest of a plan's stream: the ranked result, or the grasps sent when it ends early.
-async fn read_rest(mut stream: grasp_client::GraspStream, mut sent: Vec<v1::Grasp>) -> Streamed {
+async fn read_rest(
+    mut stream: grasp_client::GraspStream,
+    mut sent: Vec<v1::Grasp>,
+) -> Vec<v1::Grasp> {
     use v1::stream_grasps_response::Event;
     loop {
         match stream.message().await {
@@ -1013,17 +1021,9 @@ async fn read_rest(mut stream: grasp_client::GraspStream, mut sent: Vec<v1::Gras
             })) => sent.push(grasp),
             Ok(Some(v1::StreamGraspsResponse {
                 event: Some(Event::Result(reply)),
-            })) => {
-                return Streamed {
-                    grasps: reply.grasps,
-                };
-            }
+            })) => return reply.grasps,
             Ok(Some(v1::StreamGraspsResponse { event: None })) => {}
-            Ok(None) | Err(_) => {
-                return Streamed {
-                    grasps: best_first(sent),
-                };
-            }
+            Ok(None) | Err(_) => return best_first(sent),
         }
     }
 }

@@ -4,8 +4,7 @@
 
 mod common;
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpStream};
+use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use common::{Server, endless_plan, pin_cloud, plan_request};
@@ -76,28 +75,13 @@ impl RawCall {
 }
 
 fn metrics(admin: SocketAddr) -> String {
-    let mut s = TcpStream::connect_timeout(&admin, Duration::from_secs(2)).expect("admin");
-    s.set_read_timeout(Some(Duration::from_secs(5)))
-        .expect("timeout");
-    write!(
-        s,
-        "GET /metrics HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n"
-    )
-    .expect("write");
-    let mut text = String::new();
-    s.read_to_string(&mut text).expect("read");
-    text
-}
-
-fn gauge(text: &str, name: &str) -> Option<f64> {
-    text.lines()
-        .find_map(|l| l.strip_prefix(name)?.strip_prefix(' ')?.trim().parse().ok())
+    common::http_get_accept(admin, "/metrics", "*/*").2
 }
 
 async fn wait_gauge(admin: SocketAddr, name: &str, want: f64, limit: Duration) -> Option<f64> {
     let start = Instant::now();
     loop {
-        let got = gauge(&metrics(admin), name);
+        let got = common::sample(&metrics(admin), name);
         if got == Some(want) || start.elapsed() > limit {
             return got;
         }

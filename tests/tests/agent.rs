@@ -14,24 +14,13 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use common::{Server, http_get_accept};
+use common::{Server, http_get_accept, sample};
 use grasp_agent::camera::Cameras;
 use grasp_agent::cell::CellConfig;
 use grasp_agent::pick::{Agent, StopReason};
 use grasp_agent::sim_cell::SimulatedCell;
 use grasp_agent::store::Outcome;
 use grasp_sim::Preset;
-
-/// The value of the classic-format sample `series` (name and labels, exactly).
-fn sample(text: &str, series: &str) -> Option<f64> {
-    text.lines().find_map(|l| {
-        l.strip_prefix(series)?
-            .strip_prefix(' ')?
-            .trim()
-            .parse()
-            .ok()
-    })
-}
 
 /// Plans a replica has streamed, from its `/metrics`.
 fn streamed_plans(server: &Server) -> f64 {

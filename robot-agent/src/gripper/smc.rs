@@ -245,8 +245,8 @@ impl SmcJaw {
         timeout: Duration,
     ) -> Result<(), GripperError> {
         const OPERATION: &str = "activating the SMC jaw";
-        let deadline = Instant::now() + timeout;
-        let c = self.config.clone();
+        let deadline = crate::deadline_after(timeout);
+        let c = &self.config;
         for port in c.step_outputs.iter().chain([&c.drive_output]) {
             write(robot, *port, false, OPERATION, timeout).await?;
         }
@@ -289,7 +289,7 @@ impl SmcJaw {
                 expected: format!("0 to {} m", self.max_width_m()),
             });
         }
-        let deadline = Instant::now() + timeout;
+        let deadline = crate::deadline_after(timeout);
         let step = *self
             .config
             .step_for(jaw_move.width_m, jaw_move.force_n)
@@ -297,7 +297,7 @@ impl SmcJaw {
                 operation: OPERATION,
                 response: "no step in the table".into(),
             })?;
-        let c = self.config.clone();
+        let c = &self.config;
         for (bit, port) in c.step_outputs.iter().enumerate() {
             write(
                 robot,

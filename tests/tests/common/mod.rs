@@ -251,3 +251,14 @@ pub fn http_get_accept(addr: SocketAddr, path: &str, accept: &str) -> (u16, Stri
         .unwrap_or_default();
     (code, content_type, body.to_owned())
 }
+
+/// The value of the text-format sample `series` (its name and labels, exactly), if present.
+pub fn sample(text: &str, series: &str) -> Option<f64> {
+    text.lines().find_map(|l| {
+        l.strip_prefix(series)?
+            .strip_prefix(' ')?
+            .trim()
+            .parse()
+            .ok()
+    })
+}
