@@ -9,15 +9,15 @@
 //! With `--realistic`, the pin lies on a floor and the cloud is what a structured-light sensor
 //! gives: jittered (not gridded) sampling every ~0.5 mm of the pin's upper side and the floor
 //! around it (a partial view from above), Gaussian noise of σ = each `--noise-mm` value on
-//! every coordinate, and normals estimated from the cloud (16 neighbours, oriented to a
-//! viewpoint 0.5 m above). A run succeeds when it is usable and within 1 mm (TCP from the pin
+//! every coordinate, and normals estimated from the cloud as the server estimates them (its
+//! default neighbour count, oriented to a viewpoint 0.5 m above). A run succeeds when it is usable and within 1 mm (TCP from the pin
 //! axis) and 2° (tool `y` from the pin axis) of the true grasp.
 
 use std::time::Instant;
 
 use anyhow::Context;
 use grasp_planner::kdtree::PointIndex;
-use grasp_planner::math::{Point3, Real, Vector3, perturbed, pose_from_axes};
+use grasp_planner::math::{Point3, Real, Vector3, perturbed, pose_from_axes, random_in_ball};
 use grasp_planner::{IsfParams, IsfStart, ObjectSurface, catalogue, isf, synthetic};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -151,12 +151,23 @@ struct RealisticReport {
     noise_mm: f64,
     runs: usize,
     object_points: usize,
+    /// Normal estimation and KD-tree build of the cloud, once.
+    normals_ms: f64,
     success_fraction: f64,
     usable_fraction: f64,
     median_run_ms: f64,
     p95_run_ms: f64,
+    median_iterations: f64,
     median_pose_error_mm: f64,
     median_angle_error_deg: f64,
+    /// Runs that ended without a grasp, by why.
+    failed_too_few_pairs: usize,
+    failed_not_antipodal: usize,
+    failed_other: usize,
+    /// Usable runs off the true grasp: by more than the pose tolerance (the TCP elsewhere:
+    /// on the floor, on the pin's flank), and within it but tilted by more than the angle.
+    off_position: usize,
+    off_angle: usize,
 }
 
 /// Within these of the true grasp a realistic run succeeds.
@@ -181,120 +192,123 @@ fn run_realistic(args: &Args) -> anyhow::Result<()> {
             sigma_mm.is_finite() && (0.0..=5.0).contains(&sigma_mm),
             "--noise-mm {sigma_mm} is not in [0, 5]"
         );
+        let cloud = synthetic::pin_on_floor_scan(
+            PIN_RADIUS_M,
+            REALISTIC_SPACING_M,
+            sigma_mm * 1e-3,
+            args.seed,
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
-        let cloud = sensor_cloud(&mut rng, sigma_mm * 1e-3)?;
         let object_points = cloud.len();
+        let tn = Instant::now();
         let surface = ObjectSurface::with_normals_estimated(
             cloud,
-            16,
+            grasp_proto::convert::DEFAULT_NORMAL_NEIGHBOURS,
             nalgebra::Point3::new(0.0, 0.0, 0.5),
             &grasp_planner::Cancel::new(),
         )?;
-        let (mut times, mut pose_err, mut angle_err) = (vec![], vec![], vec![]);
+        let normals_ms = tn.elapsed().as_secs_f64() * 1e3;
+        let (mut times, mut pose_err, mut angle_err, mut iterations) =
+            (vec![], vec![], vec![], vec![]);
         let (mut usable, mut success) = (0usize, 0usize);
+        let (mut too_few, mut not_antipodal, mut other) = (0usize, 0usize, 0usize);
+        let (mut off_position, mut off_angle) = (0usize, 0usize);
         for _ in 0..args.runs {
             let start = perturbed_start(&mut rng, &truth, &gripper);
             let t = Instant::now();
             let r = isf(&surface, &gripper, &start, &params)?;
             times.push(t.elapsed().as_secs_f64() * 1e3);
+            iterations.push(r.iterations_per_level.iter().sum::<usize>() as f64);
             if r.stop.is_usable() {
                 usable += 1;
                 let tcp = r.scene_from_tool.translation.vector;
                 let pose = tcp.x.hypot(tcp.z - PIN_RADIUS_M) * 1e3;
                 let tool_y = r.scene_from_tool.rotation * Vector3::y();
                 let angle = tool_y.dot(&Vector3::y()).abs().min(1.0).acos().to_degrees();
-                success += usize::from(pose <= SUCCESS_POSE_MM && angle <= SUCCESS_ANGLE_DEG);
+                if pose > SUCCESS_POSE_MM {
+                    off_position += 1;
+                } else if angle > SUCCESS_ANGLE_DEG {
+                    off_angle += 1;
+                } else {
+                    success += 1;
+                }
                 pose_err.push(pose);
                 angle_err.push(angle);
+            } else {
+                match r.stop {
+                    grasp_planner::StopReason::TooFewCorrespondences { .. } => too_few += 1,
+                    grasp_planner::StopReason::NotAntipodal => not_antipodal += 1,
+                    _ => other += 1,
+                }
             }
         }
         reports.push(RealisticReport {
             noise_mm: sigma_mm,
             runs: args.runs,
             object_points,
+            normals_ms,
             success_fraction: success as f64 / args.runs as f64,
             usable_fraction: usable as f64 / args.runs as f64,
             median_run_ms: quantile(&mut times, 0.5),
             p95_run_ms: quantile(&mut times, 0.95),
+            median_iterations: quantile(&mut iterations, 0.5),
             median_pose_error_mm: quantile(&mut pose_err, 0.5),
             median_angle_error_deg: quantile(&mut angle_err, 0.5),
+            failed_too_few_pairs: too_few,
+            failed_not_antipodal: not_antipodal,
+            failed_other: other,
+            off_position,
+            off_angle,
         });
     }
     if args.json {
         println!("{}", serde_json::to_string(&reports)?);
     } else {
-        println!(
-            "{:>8} {:>6} {:>7} {:>8} {:>7} {:>7} {:>7} {:>8} {:>9}",
-            "noise_mm",
-            "runs",
-            "points",
-            "success",
-            "usable",
-            "med_ms",
-            "p95_ms",
-            "pose_mm",
-            "angle_deg"
-        );
-        for r in &reports {
-            println!(
-                "{:>8.2} {:>6} {:>7} {:>7.1}% {:>6.1}% {:>7.2} {:>7.2} {:>8.2} {:>9.2}",
-                r.noise_mm,
-                r.runs,
-                r.object_points,
-                r.success_fraction * 100.0,
-                r.usable_fraction * 100.0,
-                r.median_run_ms,
-                r.p95_run_ms,
-                r.median_pose_error_mm,
-                r.median_angle_error_deg
-            );
-        }
+        print_realistic(&reports);
     }
     Ok(())
 }
 
-/// The pin (70 mm long) on a floor as a sensor 0.5 m above sees them: the pin's upper side
-/// (normals within about 100° of up) and the floor within 40 × 50 mm, each sampled at random
-/// every ~[`REALISTIC_SPACING_M`], with Gaussian noise of `sigma_m` on every coordinate and
-/// no normals.
-fn sensor_cloud(rng: &mut ChaCha8Rng, sigma_m: Real) -> anyhow::Result<grasp_planner::PointCloud> {
-    const LENGTH_M: Real = 0.07;
-    const FLOOR_HALF_M: [Real; 2] = [0.040, 0.050];
-    let r = PIN_RADIUS_M;
-    let per_area = 1.0 / (REALISTIC_SPACING_M * REALISTIC_SPACING_M);
-    let mut points = Vec::new();
-    let mut noisy = |p: [Real; 3], rng: &mut ChaCha8Rng| {
-        let n = p.map(|v| v + sigma_m * gaussian(rng));
-        points.push(nalgebra::Point3::new(n[0] as f32, n[1] as f32, n[2] as f32));
-    };
-    // The visible arc: from 10° below the equator on one side over the top to the other.
-    let half_arc = 100f64.to_radians();
-    let pin_points = (2.0 * half_arc * r * LENGTH_M * per_area) as usize;
-    for _ in 0..pin_points {
-        let theta = rng.random_range(-half_arc..=half_arc);
-        let y = rng.random_range(-LENGTH_M / 2.0..=LENGTH_M / 2.0);
-        noisy([r * theta.sin(), y, r + r * theta.cos()], rng);
-    }
-    // The floor, except where the pin hides it (a strip as wide as the pin).
-    let floor_points = (4.0 * FLOOR_HALF_M[0] * FLOOR_HALF_M[1] * per_area) as usize;
-    for _ in 0..floor_points {
-        let (x, y) = (
-            rng.random_range(-FLOOR_HALF_M[0]..=FLOOR_HALF_M[0]),
-            rng.random_range(-FLOOR_HALF_M[1]..=FLOOR_HALF_M[1]),
+/// The realistic mode's table, one row per noise level.
+fn print_realistic(reports: &[RealisticReport]) {
+    println!(
+        "{:>8} {:>6} {:>7} {:>8} {:>7} {:>7} {:>7} {:>8} {:>9} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7}",
+        "noise_mm",
+        "runs",
+        "points",
+        "success",
+        "usable",
+        "med_ms",
+        "p95_ms",
+        "pose_mm",
+        "angle_deg",
+        "iters",
+        "few",
+        "antip",
+        "other",
+        "off_pos",
+        "off_ang"
+    );
+    for r in reports {
+        println!(
+            "{:>8.2} {:>6} {:>7} {:>7.1}% {:>6.1}% {:>7.2} {:>7.2} {:>8.2} {:>9.2} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7}",
+            r.noise_mm,
+            r.runs,
+            r.object_points,
+            r.success_fraction * 100.0,
+            r.usable_fraction * 100.0,
+            r.median_run_ms,
+            r.p95_run_ms,
+            r.median_pose_error_mm,
+            r.median_angle_error_deg,
+            r.median_iterations,
+            r.failed_too_few_pairs,
+            r.failed_not_antipodal,
+            r.failed_other,
+            r.off_position,
+            r.off_angle
         );
-        if x.abs() < r && y.abs() < LENGTH_M / 2.0 {
-            continue;
-        }
-        noisy([x, y, 0.0], rng);
     }
-    Ok(grasp_planner::PointCloud::new(points)?)
-}
-
-/// A standard normal sample (Box–Muller).
-fn gaussian(rng: &mut impl Rng) -> Real {
-    let u: Real = rng.random_range(Real::EPSILON..1.0);
-    let v: Real = rng.random_range(0.0..1.0);
-    (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
 }
 
 fn rayon_threads() -> usize {
@@ -313,20 +327,6 @@ fn perturbed_start(
     IsfStart {
         scene_from_tool: perturbed(truth, offset, rotation),
         width_m: rng.random_range(gripper.d_min_m()..=gripper.d_max_m()),
-    }
-}
-
-/// A uniform sample of the unit ball.
-fn random_in_ball(rng: &mut impl Rng) -> Vector3 {
-    loop {
-        let v = Vector3::new(
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        );
-        if v.norm_squared() <= 1.0 {
-            return v;
-        }
     }
 }
 

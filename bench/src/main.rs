@@ -2,6 +2,7 @@
 //! with `--json`). Every workload is generated from a seed, so runs are comparable.
 
 mod agent;
+mod clear_cmd;
 mod isf;
 mod load;
 mod plan_cmd;
@@ -26,6 +27,10 @@ enum Command {
     Isf(isf::Args),
     /// The planning pipeline on simulated single/light/heavy scenes, with physics lift tests.
     Plan(plan_cmd::Args),
+    /// The clutter-removal protocol in the sim's physics: plan, pick the rank-1 grasp, take
+    /// out what was lifted, re-scan, until the bin is empty, no grasp is found or two picks
+    /// fail in a row; every gripper, part set and preset, beside a naive top-down baseline.
+    Clear(clear_cmd::Args),
     /// End-to-end `PlanGrasps` latency over gRPC on loopback for heavy scenes, and the
     /// decode + KD-tree floor measured in the same run; with `--replicas N`, throughput with
     /// 1 and N replica processes through the balancing client.
@@ -46,6 +51,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Isf(args) => isf::run(&args),
         Command::Plan(args) => plan_cmd::run(&args),
+        Command::Clear(args) => clear_cmd::run(&args),
         Command::Serve(args) => serve::run(&args),
         Command::Load(args) => load::run(&args),
         Command::Agent(args) => agent::run(&args),

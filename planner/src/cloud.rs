@@ -249,7 +249,9 @@ impl PointCloud {
     }
 
     /// Estimates a unit normal per point: the least-variance direction (PCA) of its `k`
-    /// nearest neighbours, flipped to face `viewpoint` (a camera position, same frame).
+    /// nearest neighbours, flipped to face `viewpoint` (a camera position, same frame), except
+    /// on the silhouette, where a normal nearly across the ray to the viewpoint takes the side
+    /// of the smooth surface it continues (see [`SILHOUETTE_COS`]).
     pub fn estimate_normals(&mut self, k: usize, viewpoint: Point3<f32>) -> Result<(), CloudError> {
         if self.is_empty() {
             return Err(CloudError::Empty);
@@ -292,6 +294,7 @@ impl PointCloud {
                 }
                 Ok(())
             })?;
+        orient_silhouette(&self.points, &mut normals, index, k, viewpoint, cancel)?;
         self.normals = Some(normals);
         Ok(())
     }
@@ -328,6 +331,94 @@ fn check_points(points: &[Point3<f32>]) -> Result<(), CloudError> {
                 y: p.y,
                 z: p.z,
             });
+        }
+    }
+    Ok(())
+}
+
+/// A normal within this cosine of perpendicular to the ray to the viewpoint lies on the
+/// part's silhouette as the sensor saw it (cos 70°): there the viewpoint does not decide which
+/// way the surface faces (a cylinder's flank at and below its equator, flipped either way by
+/// sensor noise), so its orientation comes from its neighbours.
+pub const SILHOUETTE_COS: f32 = 0.34;
+
+/// Neighbouring normals this far apart or more (cos 60°) pass no orientation across: the edge
+/// between them is a crease, where "the same side" means nothing.
+const ORIENTATION_MIN_COS: f32 = 0.5;
+
+/// Re-orients the silhouette normals ([`SILHOUETTE_COS`]) from the surface they continue:
+/// starting from the normals the viewpoint orients with confidence, each silhouette normal
+/// takes the side of the neighbour it is most nearly parallel to, best-aligned first (the
+/// minimum-spanning-tree propagation of Hoppe et al., 1992, seeded by the viewpoint). A
+/// silhouette normal reached across no smooth edge keeps the viewpoint's side. Deterministic:
+/// the neighbour queries run in parallel, the propagation in one order.
+fn orient_silhouette(
+    points: &[Point3<f32>],
+    normals: &mut [Vector3<f32>],
+    index: &PointIndex,
+    k: usize,
+    viewpoint: Point3<f32>,
+    cancel: &crate::cancel::Cancel,
+) -> Result<(), CloudError> {
+    use std::cmp::Reverse;
+    use std::collections::{BinaryHeap, HashMap};
+
+    let unsure: Vec<usize> = (0..points.len())
+        .filter(|&i| {
+            (viewpoint - points[i])
+                .try_normalize(1e-9)
+                .is_some_and(|v| normals[i].dot(&v).abs() < SILHOUETTE_COS)
+        })
+        .collect();
+    if unsure.is_empty() {
+        return Ok(());
+    }
+    let neighbours: Vec<Vec<usize>> = unsure
+        .par_chunks(NORMALS_CHUNK)
+        .map(|chunk| {
+            if let Some(why) = cancel.check() {
+                return Err(CloudError::Stopped(why));
+            }
+            Ok(chunk
+                .iter()
+                .map(|&i| index.nearest_n(&points[i], k))
+                .collect::<Vec<_>>())
+        })
+        .collect::<Result<Vec<_>, _>>()?
+        .concat();
+    let slot: HashMap<usize, usize> = unsure.iter().enumerate().map(|(s, &i)| (i, s)).collect();
+    let mut oriented = vec![false; unsure.len()];
+    // (alignment as ordered bits, the slot to orient (lowest first on ties), the neighbour
+    // whose side it takes).
+    let mut heap: BinaryHeap<(u32, Reverse<usize>, usize)> = BinaryHeap::new();
+    let offer = |heap: &mut BinaryHeap<_>, to: usize, from: usize, normals: &[Vector3<f32>]| {
+        let alignment = normals[unsure[to]].dot(&normals[from]).abs();
+        if alignment >= ORIENTATION_MIN_COS {
+            heap.push((alignment.to_bits(), Reverse(to), from));
+        }
+    };
+    for (s, list) in neighbours.iter().enumerate() {
+        for &j in list {
+            if !slot.contains_key(&j) {
+                offer(&mut heap, s, j, normals);
+            }
+        }
+    }
+    while let Some((_, Reverse(s), from)) = heap.pop() {
+        if oriented[s] {
+            continue;
+        }
+        oriented[s] = true;
+        let i = unsure[s];
+        if normals[i].dot(&normals[from]) < 0.0 {
+            normals[i] = -normals[i];
+        }
+        for &j in &neighbours[s] {
+            if let Some(&t) = slot.get(&j)
+                && !oriented[t]
+            {
+                offer(&mut heap, t, i, normals);
+            }
         }
     }
     Ok(())

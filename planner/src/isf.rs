@@ -88,7 +88,10 @@ pub struct IsfParams {
     pub max_iterations: usize,
     /// Convergence band `ε0`; level `l` uses `2^l·ε0` on the ratio `η`.
     pub epsilon: Real,
-    /// Weight `α` of the normal terms, metres per unit of normal misalignment.
+    /// Weight `α` of the normal terms, metres per unit of normal misalignment. 0.05 m: a
+    /// degree of misalignment weighs like 0.9 mm of distance. At 0.1 m the normals a sensor's
+    /// noise tilts held the fit tilted too (`grasp-bench isf --realistic`: 2° median at
+    /// σ = 0.3 mm); at 0.03 m the rank-1 grasps on heavy pin bins lifted less often.
     pub normal_weight_m: Real,
     /// Normal filter: a pair survives when the angle between the finger normal and the object
     /// normal is at least this (they must face each other), radians.
@@ -134,7 +137,7 @@ impl Default for IsfParams {
             levels: 4,
             max_iterations: 200,
             epsilon: 0.008,
-            normal_weight_m: 0.1,
+            normal_weight_m: 0.05,
             min_normal_angle_rad: 135f64.to_radians(),
             min_antipodal_angle_rad: 135f64.to_radians(),
             distance_gate_m: 0.004,
@@ -317,6 +320,12 @@ pub fn isf(
             .collect();
         let mut e_s = Real::INFINITY;
         let mut searching_for = 0usize;
+        let mut best = Best {
+            error: Real::INFINITY,
+            pose,
+            width,
+            since: 0,
+        };
         let mut it = 0;
         stop = StopReason::IterationCap;
         // Line 6: iterate until η ∈ [1 − ε_l, 1 + ε_l] or I_l iterations.
@@ -376,7 +385,7 @@ pub fn isf(
             // Line 10: IPFO solves (R*, t*, δd*) on the fixed pairs.
             let before = pose;
             let before_width = width;
-            if !ipfo(
+            let Some(error) = ipfo(
                 gripper,
                 params,
                 &work.pairs,
@@ -389,12 +398,32 @@ pub fn isf(
                 !searching,
                 &mut pose,
                 &mut width,
-            ) {
+            ) else {
                 stop = StopReason::NumericalFailure;
                 pose = before;
                 width = before_width;
                 iterations_per_level[level] = it;
                 break 'levels;
+            };
+            // Our addition: on a noisy cloud the discrete correspondences can hold the fit in
+            // a cycle of small steps about its optimum, which neither `η` nor the step size
+            // ends. A level whose error has not improved on its best for a few iterations
+            // ends there, at its best.
+            if searching || error < best.error * (1.0 - STALL_IMPROVEMENT) {
+                best = Best {
+                    error: if searching { Real::INFINITY } else { error },
+                    pose,
+                    width,
+                    since: 0,
+                };
+            } else {
+                best.since += 1;
+                if best.since >= STALL_ITERATIONS {
+                    pose = best.pose;
+                    width = best.width;
+                    stop = StopReason::Converged;
+                    break;
+                }
             }
             // Lines 11–13: S^f, ∂F and d are updated through (pose, width).
             // Line 14: e_s ← ‖S^f − S^f_0‖ (RMS), η ← e_s / e_{s,p}.
@@ -631,7 +660,8 @@ struct Reach {
 }
 
 /// IPFO: block-coordinate descent over the jaw displacement and the palm pose, on fixed
-/// pairs (the jaw held where `move_jaw` is false). Returns false if the solve degenerated.
+/// pairs (the jaw held where `move_jaw` is false). Returns the pairs' error `E` at the result,
+/// or `None` if the solve degenerated.
 ///
 /// The finger step runs first in each round: the jaw takes up what it can before the palm
 /// moves. With the palm first, a part seen only from above (its sides occluded, as a
@@ -645,7 +675,7 @@ fn ipfo(
     move_jaw: bool,
     pose: &mut Pose,
     width: &mut Real,
-) -> bool {
+) -> Option<Real> {
     let alpha = params.normal_weight_m;
     let mut previous = Real::INFINITY;
     for _ in 0..params.ipfo_iterations {
@@ -653,19 +683,19 @@ fn ipfo(
             finger_step(gripper, pairs, pose, width);
         }
         if !palm_step(gripper, params, pairs, reach, pose, *width) {
-            return false;
+            return None;
         }
         // Stop when the error no longer changes.
         let e = pair_error(gripper, pairs, pose, *width, alpha);
         if !e.is_finite() {
-            return false;
+            return None;
         }
         if (previous - e).abs() <= 1e-3 * e + 1e-12 {
             break;
         }
         previous = e;
     }
-    true
+    Some(previous.min(pair_error(gripper, pairs, pose, *width, alpha)))
 }
 
 /// Finger step, (R, t) fixed: residual `H_i + K_i·Δ` with `H_i = (p̂_i − q_i)·n_q` and
@@ -746,10 +776,10 @@ fn palm_step(
         h += row * row.transpose() * w2;
         g += row * (-a.dot(&(tcp - reach.start_tcp))) * w2;
     }
-    // Light damping keeps symmetric directions (sliding along a pin) from drifting.
+    // Damping keeps symmetric directions (sliding along a pin) from drifting.
     for k in 0..3 {
-        h[(k, k)] += 2e-6 * n;
-        h[(k + 3, k + 3)] += 1e-5 * n;
+        h[(k, k)] += ROTATION_DAMPING * n;
+        h[(k + 3, k + 3)] += TRANSLATION_DAMPING * n;
     }
     let Some(x) = h.cholesky().map(|ch| ch.solve(&g)) else {
         return false;
@@ -767,6 +797,31 @@ fn palm_step(
 
 /// Iterations a level may hold the jaw open for a finger without pairs before the run fails.
 const MAX_SEARCH_ITERATIONS: usize = 3;
+
+/// A level's best state so far: the pairs' error after IPFO, where, and how many iterations
+/// ago.
+struct Best {
+    error: Real,
+    pose: Pose,
+    width: Real,
+    since: usize,
+}
+
+/// Iterations without a new best that end a level ([`Best`]).
+const STALL_ITERATIONS: usize = 2;
+
+/// What counts as a new best: the error falls by at least this fraction of the best.
+const STALL_IMPROVEMENT: Real = 0.01;
+
+/// Damping of the palm step's translation, per pair (against the point-to-plane rows' unit
+/// weight): a direction the pairs do not constrain (along a cylinder's axis) has no curvature
+/// of its own, so without it the step along it is the ratio of two noise terms and the fit
+/// slides along the part, off its end, onto what lies beside it.
+const TRANSLATION_DAMPING: Real = 1e-2;
+
+/// Damping of the palm step's rotation, per pair (m², against rows of the lever arm's
+/// length squared, about 1e-4 m² on a fingertip).
+const ROTATION_DAMPING: Real = 2e-6;
 
 /// Largest rotation of one palm step, radians.
 const MAX_ROTATION_STEP_RAD: Real = 0.1;

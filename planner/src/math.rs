@@ -59,6 +59,20 @@ pub fn perturbed(pose: &Pose, offset: Vector3, axis_angle: Vector3) -> Pose {
     )
 }
 
+/// A uniform sample of the unit ball (by rejection).
+pub fn random_in_ball(rng: &mut impl rand::Rng) -> Vector3 {
+    loop {
+        let v = Vector3::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        if v.norm_squared() <= 1.0 {
+            return v;
+        }
+    }
+}
+
 /// Tolerance on the length of every vector or quaternion that must be of unit length (a
 /// spec's axes and normals, a request's approach direction, a wire pose's orientation): one
 /// part in a thousand, so that hand-typed values such as `0.707` pass.

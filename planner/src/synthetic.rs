@@ -1,7 +1,9 @@
-//! Seed-free synthetic surfaces (points with outward unit normals) for tests, benchmarks and
-//! demos: a cylinder, a sphere, a box and a plane, each centred at the origin.
+//! Synthetic surfaces for tests, benchmarks and demos: seed-free ones (points with outward
+//! unit normals: a cylinder, a sphere, a box and a plane, each centred at the origin), and a
+//! seeded sensor-like scan of a pin on a floor ([`pin_on_floor_scan`]).
 
 use nalgebra::{Point3, Vector3};
+use rand::{Rng, SeedableRng};
 
 use crate::cloud::PointCloud;
 use crate::math::{Pose, Real};
@@ -159,4 +161,50 @@ pub fn hostile_gripper_specs() -> Vec<(&'static str, crate::GripperSpec)> {
         ("mesh spacing 1e-300 m", tiny_spacing),
         ("2000 fingers", many_fingers),
     ]
+}
+
+/// A pin of `radius_m`, 70 mm long, lying along `y` on a floor at `z = 0`, as a
+/// structured-light sensor 0.5 m above sees them: the pin's upper side from 10° below the
+/// equator on one side over the top to the other, and the floor within 40 × 50 mm except
+/// where the pin hides it, each sampled at random (not on a grid) about every `spacing_m`,
+/// with Gaussian noise of `sigma_m` on every coordinate, and no normals. Deterministic for a
+/// seed.
+#[must_use]
+pub fn pin_on_floor_scan(radius_m: Real, spacing_m: Real, sigma_m: Real, seed: u64) -> PointCloud {
+    const LENGTH_M: Real = 0.07;
+    const FLOOR_HALF_M: [Real; 2] = [0.040, 0.050];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let r = radius_m;
+    let per_area = 1.0 / (spacing_m * spacing_m);
+    let mut points = Vec::new();
+    let mut noisy = |p: [Real; 3], rng: &mut rand_chacha::ChaCha8Rng| {
+        let n = p.map(|v| v + sigma_m * gaussian(rng));
+        points.push(Point3::new(n[0], n[1], n[2]).cast::<f32>());
+    };
+    let half_arc = 100f64.to_radians();
+    let pin_points = (2.0 * half_arc * r * LENGTH_M * per_area) as usize;
+    for _ in 0..pin_points {
+        let theta = rng.random_range(-half_arc..=half_arc);
+        let y = rng.random_range(-LENGTH_M / 2.0..=LENGTH_M / 2.0);
+        noisy([r * theta.sin(), y, r + r * theta.cos()], &mut rng);
+    }
+    let floor_points = (4.0 * FLOOR_HALF_M[0] * FLOOR_HALF_M[1] * per_area) as usize;
+    for _ in 0..floor_points {
+        let (x, y) = (
+            rng.random_range(-FLOOR_HALF_M[0]..=FLOOR_HALF_M[0]),
+            rng.random_range(-FLOOR_HALF_M[1]..=FLOOR_HALF_M[1]),
+        );
+        if x.abs() < r && y.abs() < LENGTH_M / 2.0 {
+            continue;
+        }
+        noisy([x, y, 0.0], &mut rng);
+    }
+    PointCloud::new(points).unwrap_or_default()
+}
+
+/// A standard normal sample (Box–Muller).
+fn gaussian(rng: &mut impl Rng) -> Real {
+    let u: Real = rng.random_range(Real::EPSILON..1.0);
+    let v: Real = rng.random_range(0.0..1.0);
+    (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
 }

@@ -19,6 +19,7 @@ use grasp_planner::{
 };
 use nalgebra::Point3;
 use proptest::prelude::*;
+use rand::{Rng, SeedableRng};
 
 const PIN_RADIUS_M: Real = catalogue::DEFAULT_GROOVE_RADIUS_M;
 
@@ -309,6 +310,75 @@ fn normals_estimated_on_the_index_match_a_separate_estimate() {
         )
         .unwrap_err(),
         CloudError::Empty
+    );
+}
+
+/// Normals estimated as a structured-light scan gives them: 32 neighbours, the sensor above.
+fn scanned_pin_on_floor(sigma_m: Real, seed: u64) -> ObjectSurface {
+    ObjectSurface::with_normals_estimated(
+        synthetic::pin_on_floor_scan(PIN_RADIUS_M, 0.0005, sigma_m, seed),
+        32,
+        Point3::new(0.0, 0.0, 0.5),
+        &grasp_planner::Cancel::new(),
+    )
+    .unwrap()
+}
+
+#[test]
+fn silhouette_normals_take_the_side_of_the_surface_they_continue() {
+    // The pin's flanks at and below its equator face across or away from the sensor above:
+    // oriented toward it they would point into the pin (and a groove could not pair with
+    // them). They must point out of the pin, as the top does.
+    let surface = scanned_pin_on_floor(0.0, 3);
+    let (points, normals) = (surface.cloud().points(), surface.cloud().normals().unwrap());
+    let flank: Vec<usize> = (0..points.len())
+        .filter(|&i| points[i].x.abs() > 0.009 && points[i].z < 0.0105 && points[i].z > 0.008)
+        .collect();
+    assert!(flank.len() > 100, "{} flank points", flank.len());
+    let outward = flank
+        .iter()
+        .filter(|&&i| normals[i].x * points[i].x.signum() > 0.5)
+        .count();
+    assert!(
+        outward * 100 >= flank.len() * 99,
+        "{outward} of {} flank normals point out of the pin",
+        flank.len()
+    );
+}
+
+#[test]
+fn a_noisy_scan_of_a_pin_on_a_floor_is_fitted_within_1_mm_and_2_degrees() {
+    // A 20 mm pin lying on a floor, scanned with σ = 0.3 mm of noise, normals estimated from
+    // the cloud; starts up to 10 mm and 15° off the grasp across it from above. The floor
+    // beside the pin must not capture the fingers, the fit must not slide off along the pin,
+    // and the noisy normals must not tilt it (before: 44 % of starts within tolerance).
+    let g = default_gripper();
+    let surface = scanned_pin_on_floor(0.0003, 1);
+    let truth = top_down([0.0, 0.0, PIN_RADIUS_M], 0.0);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let runs = 40;
+    let mut good = 0;
+    for _ in 0..runs {
+        let start = perturbed(
+            &truth,
+            grasp_planner::math::random_in_ball(&mut rng) * 0.010,
+            grasp_planner::math::random_in_ball(&mut rng) * 15f64.to_radians(),
+        );
+        let width = rng.random_range(g.d_min_m()..=g.d_max_m());
+        let r = run(&surface, &g, start, width);
+        let tcp = r.scene_from_tool.translation.vector;
+        let axis = r.scene_from_tool.rotation * Vector3::y();
+        let angle = axis.dot(&Vector3::y()).abs().min(1.0).acos();
+        if r.stop.is_usable()
+            && tcp.x.hypot(tcp.z - PIN_RADIUS_M) <= 0.001
+            && angle <= 2f64.to_radians()
+        {
+            good += 1;
+        }
+    }
+    assert!(
+        good * 100 >= runs * 90,
+        "{good} of {runs} fits within 1 mm and 2 degrees"
     );
 }
 

@@ -12,8 +12,11 @@ use crate::v1;
 
 /// Bytes per packed point or normal: three little-endian `f32`.
 pub const BYTES_PER_POINT: usize = 12;
-/// Neighbours for normal estimation when a request does not say.
-pub const DEFAULT_NORMAL_NEIGHBOURS: usize = 16;
+/// Neighbours for normal estimation when a request does not say: enough that a
+/// structured-light cloud (0.5 mm spacing, noise σ up to 0.3 mm) gives normals ISF can fit
+/// within 2° (`grasp-bench isf --realistic`; 16 left a third of the fits off at σ = 0.3 mm).
+/// A sparse or clean cloud may ask for fewer and save time.
+pub const DEFAULT_NORMAL_NEIGHBOURS: usize = 32;
 
 /// A request field that cannot be turned into a planner value.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

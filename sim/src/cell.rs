@@ -11,6 +11,9 @@
 //!   lift test closes them, and reports the part between all fingers, if any.
 //! - [`SimCell::scan`] ray-casts the parts still in the bin with the cell's cameras. The hand
 //!   is not in the cameras' view (a cell scans with the robot parked out of it).
+//! - [`SimCell::pick`] runs one round of the clutter-removal protocol: the lift test's
+//!   phases in this world, so that what a pick disturbs stays disturbed and a lifted part
+//!   leaves the bin.
 //!
 //! A part that touches no finger and lies outside the bin (dropped at the drop pose, or
 //! knocked out) leaves the cell: it is taken out of the world and counted in
@@ -21,7 +24,10 @@ use grasp_planner::{CloudError, Gripper, PointCloud};
 use nalgebra::Isometry3;
 
 use crate::camera::{Scan, StereoCamera};
-use crate::lift::{Hand, SpawnedHand};
+use crate::lift::{
+    Hand, LiftError, LiftFailure, LiftOutcome, LiftParams, SpawnedHand, approach_failure,
+    open_width_m, pregrasp,
+};
 use crate::scene::{Bin, PlacedPart, parts_from_pose};
 use crate::world::{DT_S, World};
 use crate::{Scene, scan_scene};
@@ -39,6 +45,8 @@ pub const FREE_SPACE_M: f64 = 0.03;
 const PILE_ABOVE_RIM_M: f64 = 0.05;
 /// A part whose centre is this far above the rim, or more, is out of the bin, metres.
 const ABOVE_RIM_M: f64 = 0.3;
+/// The speed [`SimCell::pick`] opens the jaw at, m/s.
+const JAW_SPEED_M_S: f64 = 0.1;
 /// Physics steps with an unchanged width that end a jaw motion.
 const STILL_STEPS: usize = 24;
 
@@ -70,6 +78,8 @@ pub struct SimCell {
     /// How far the hand reaches from the tool origin, jaw at its widest, metres.
     hand_reach_m: f64,
     base_from_tool: Pose,
+    /// Where the tool started: where [`Self::pick`] parks it.
+    home: Pose,
 }
 
 impl SimCell {
@@ -104,6 +114,7 @@ impl SimCell {
             removed: Vec::new(),
             hand,
             base_from_tool: *base_from_tool,
+            home: *base_from_tool,
         }
     }
 
@@ -204,6 +215,90 @@ impl SimCell {
             self.world.step();
         }
         self.remove_parts_out_of_the_bin();
+    }
+
+    /// One pick of the clutter-removal protocol, with the lift test's phases and parameters
+    /// (see [`crate::lift_test`]) in this cell's world:
+    ///
+    /// 1. the open hand's sweep from the pre-grasp pose to the grasp must touch nothing (the
+    ///    scene as it is now); on contact the pick fails and nothing moves, as a cell's
+    ///    collision detection stops the arm;
+    /// 2. the hand goes to the pre-grasp pose through free space, opens as planned, moves to
+    ///    the grasp in physics, and closes with the bounded force;
+    /// 3. it lifts `lift_m` straight up at the tool's speed ([`MAX_STEP_M`] per step) and holds;
+    ///    the part between the fingers must stay within the slip and twist bounds.
+    ///
+    /// A lifted part leaves the cell ([`Self::removed_parts`]); on a failure the jaw opens
+    /// where it is and whatever it held falls back. Either way the hand then backs off along
+    /// the approach and parks where the cell started it, and the parts settle for
+    /// `hold_s`. The outcome's `part` is the starting scene's index.
+    pub fn pick(
+        &mut self,
+        base_from_tool: &Pose,
+        width_m: f64,
+        params: &LiftParams,
+    ) -> Result<LiftOutcome, LiftError> {
+        let open = open_width_m(&self.gripper, width_m, params)?;
+        let hand = Hand::new(&self.gripper, open - self.gripper.d0_m());
+        if let Some(failure) =
+            approach_failure(&self.scene(), &hand, base_from_tool, &self.gripper, params)
+        {
+            return Ok(LiftOutcome::failed(failure, None, None, open));
+        }
+        let above = pregrasp(&self.gripper, base_from_tool, params);
+        self.hand.teleport(&mut self.world, &above.cast());
+        self.base_from_tool = above;
+        self.set_jaw(open, JAW_SPEED_M_S, params.grip_force_n);
+        self.move_tool(&[*base_from_tool]);
+        let closed = self.set_jaw(
+            self.gripper.d_min_m(),
+            params.close_speed_m_s,
+            params.grip_force_n,
+        );
+        let outcome = match closed.held_part {
+            None => {
+                let (_, touching) = self.hand.held_part(&self.world);
+                LiftOutcome::failed(
+                    LiftFailure::NothingGrasped { touching },
+                    None,
+                    None,
+                    closed.width_m,
+                )
+            }
+            Some(part) => {
+                let before = self.part_in_hand(part);
+                let lifted = nalgebra::Translation3::new(0.0, 0.0, params.lift_m) * base_from_tool;
+                self.move_tool(&[lifted]);
+                self.step(params.hold_s);
+                let outcome = LiftOutcome::held(
+                    part,
+                    self.parts[part].part.name.clone(),
+                    &before,
+                    &self.part_in_hand(part),
+                    closed.width_m,
+                    params,
+                );
+                if outcome.success && self.hand.held_part(&self.world).0 == Some(part) {
+                    self.world.bodies[self.world.part_bodies[part]].set_enabled(false);
+                    self.removed.push(part);
+                }
+                outcome
+            }
+        };
+        self.set_jaw(open, JAW_SPEED_M_S, params.grip_force_n);
+        let back = pregrasp(&self.gripper, &self.base_from_tool, params);
+        self.move_tool(&[back]);
+        let home = self.home;
+        self.hand.teleport(&mut self.world, &home.cast());
+        self.base_from_tool = home;
+        self.step(params.hold_s);
+        Ok(outcome)
+    }
+
+    /// Part `k`'s pose relative to the palm.
+    fn part_in_hand(&self, k: usize) -> Isometry3<f32> {
+        self.world.bodies[self.hand.palm].position().inverse()
+            * self.world.bodies[self.world.part_bodies[k]].position()
     }
 
     /// The starting scene's indices of the parts that left the cell, in the order they left.

@@ -165,10 +165,6 @@ const CONTACT_BALL_M: f32 = 0.0005;
 const FINGER_MASS_KG: f32 = 0.05;
 
 /// Runs the lift test of the grasp `base_from_tool` at `width_m`.
-#[expect(
-    clippy::too_many_lines,
-    reason = "the phases of one lift in the order they happen: approach, close, lift, hold"
-)]
 pub fn lift_test(
     scene: &Scene,
     gripper: &Gripper,
@@ -176,60 +172,22 @@ pub fn lift_test(
     width_m: f64,
     params: &LiftParams,
 ) -> Result<LiftOutcome, LiftError> {
-    let (d_min, d_max, d0) = (gripper.d_min_m(), gripper.d_max_m(), gripper.d0_m());
-    if !(width_m.is_finite() && (d_min - 1e-9..=d_max + 1e-9).contains(&width_m)) {
-        return Err(LiftError::Width {
-            width_m,
-            d_min_m: d_min,
-            d_max_m: d_max,
-        });
-    }
-    for (name, v) in [
-        ("grip_force_n", params.grip_force_n),
-        ("close_speed_m_s", params.close_speed_m_s),
-        ("lift_m", params.lift_m),
-        ("lift_speed_m_s", params.lift_speed_m_s),
-        ("hold_s", params.hold_s),
-        ("max_slip_m", params.max_slip_m),
-        ("max_twist_rad", params.max_twist_rad),
-    ] {
-        if !(v.is_finite() && v > 0.0) {
-            return Err(LiftError::Param(name));
-        }
-    }
-    let open = params
-        .open_width_m
-        .unwrap_or(width_m + params.open_margin_m.max(0.0))
-        .max(width_m)
-        .min(d_max);
+    let (d_min, d0) = (gripper.d_min_m(), gripper.d0_m());
+    let open = open_width_m(gripper, width_m, params)?;
     let hand = Hand::new(gripper, open - d0);
-    let outcome = |failure, part: Option<usize>| LiftOutcome {
-        success: false,
-        part,
-        part_name: part.map(|k| scene.parts[k].part.name.clone()),
-        failure: Some(failure),
-        moved_m: 0.0,
-        rotated_rad: 0.0,
-        closed_width_m: open,
-    };
 
     // 1. Approach: sweep the open hand in 1 mm steps; contact there is a failure.
-    let obstacles = Obstacles::new(scene);
-    let approach = base_from_tool.rotation * gripper.approach_axis();
-    let steps = (params.pregrasp_offset_m.max(0.0) / 0.001).ceil() as usize;
-    for k in 0..=steps {
-        let remaining = params.pregrasp_offset_m.max(0.0) * (1.0 - k as f64 / steps.max(1) as f64);
-        let pose = Translation3::from(-approach * remaining) * base_from_tool;
-        if let Some(with) = hand.first_hit(&pose.cast(), &obstacles) {
-            return Ok(outcome(
-                LiftFailure::ApproachCollision {
-                    with: obstacles.describe(with, scene),
-                    remaining_m: remaining,
-                },
-                None,
-            ));
-        }
+    if let Some(failure) = approach_failure(scene, &hand, base_from_tool, gripper, params) {
+        return Ok(LiftOutcome::failed(failure, None, None, open));
     }
+    let outcome = |failure, part: Option<usize>| {
+        LiftOutcome::failed(
+            failure,
+            part,
+            part.map(|k| scene.parts[k].part.name.clone()),
+            open,
+        )
+    };
 
     // 2. Close with bounded force.
     let mut world = World::new(&scene.bin);
@@ -288,25 +246,132 @@ pub fn lift_test(
     for _ in 0..((params.hold_s / f64::from(DT_S)).ceil() as usize) {
         world.step();
     }
-    let after = relative(&world);
-    let moved_m = f64::from((after.translation.vector - before.translation.vector).norm());
-    let rotated_rad = f64::from(before.rotation.angle_to(&after.rotation));
-    let failure = if moved_m > params.max_slip_m {
-        Some(LiftFailure::Slipped { moved_m })
-    } else if rotated_rad > params.max_twist_rad {
-        Some(LiftFailure::Twisted { rotated_rad })
-    } else {
-        None
-    };
-    Ok(LiftOutcome {
-        success: failure.is_none(),
-        part: Some(part),
-        part_name: Some(scene.parts[part].part.name.clone()),
-        failure,
-        moved_m,
-        rotated_rad,
+    Ok(LiftOutcome::held(
+        part,
+        scene.parts[part].part.name.clone(),
+        &before,
+        &relative(&world),
         closed_width_m,
+        params,
+    ))
+}
+
+/// The jaw's opening for the approach to a grasp of `width_m` ([`LiftParams::open_width_m`],
+/// else the width plus the margin, within the limits), once the width and the parameters are
+/// checked.
+pub(crate) fn open_width_m(
+    gripper: &Gripper,
+    width_m: f64,
+    params: &LiftParams,
+) -> Result<f64, LiftError> {
+    let (d_min, d_max) = (gripper.d_min_m(), gripper.d_max_m());
+    if !(width_m.is_finite() && (d_min - 1e-9..=d_max + 1e-9).contains(&width_m)) {
+        return Err(LiftError::Width {
+            width_m,
+            d_min_m: d_min,
+            d_max_m: d_max,
+        });
+    }
+    for (name, v) in [
+        ("grip_force_n", params.grip_force_n),
+        ("close_speed_m_s", params.close_speed_m_s),
+        ("lift_m", params.lift_m),
+        ("lift_speed_m_s", params.lift_speed_m_s),
+        ("hold_s", params.hold_s),
+        ("max_slip_m", params.max_slip_m),
+        ("max_twist_rad", params.max_twist_rad),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(LiftError::Param(name));
+        }
+    }
+    Ok(params
+        .open_width_m
+        .unwrap_or(width_m + params.open_margin_m.max(0.0))
+        .max(width_m)
+        .min(d_max))
+}
+
+/// The pre-grasp pose of a grasp: backed off along its approach axis by
+/// [`LiftParams::pregrasp_offset_m`].
+pub(crate) fn pregrasp(gripper: &Gripper, base_from_tool: &Pose, params: &LiftParams) -> Pose {
+    let approach = base_from_tool.rotation * gripper.approach_axis();
+    Translation3::from(-approach * params.pregrasp_offset_m.max(0.0)) * base_from_tool
+}
+
+/// The approach sweep: the open `hand` from the pre-grasp pose to the grasp in 1 mm steps
+/// against the scene's bin and part hulls; the first contact, if any, as a failure.
+pub(crate) fn approach_failure(
+    scene: &Scene,
+    hand: &Hand,
+    base_from_tool: &Pose,
+    gripper: &Gripper,
+    params: &LiftParams,
+) -> Option<LiftFailure> {
+    let obstacles = Obstacles::new(scene);
+    let approach = base_from_tool.rotation * gripper.approach_axis();
+    let offset = params.pregrasp_offset_m.max(0.0);
+    let steps = (offset / 0.001).ceil() as usize;
+    (0..=steps).find_map(|k| {
+        let remaining = offset * (1.0 - k as f64 / steps.max(1) as f64);
+        let pose = Translation3::from(-approach * remaining) * base_from_tool;
+        hand.first_hit(&pose.cast(), &obstacles)
+            .map(|with| LiftFailure::ApproachCollision {
+                with: obstacles.describe(with, scene),
+                remaining_m: remaining,
+            })
     })
+}
+
+impl LiftOutcome {
+    /// A failed lift.
+    pub(crate) fn failed(
+        failure: LiftFailure,
+        part: Option<usize>,
+        part_name: Option<String>,
+        closed_width_m: f64,
+    ) -> Self {
+        Self {
+            success: false,
+            part,
+            part_name,
+            failure: Some(failure),
+            moved_m: 0.0,
+            rotated_rad: 0.0,
+            closed_width_m,
+        }
+    }
+
+    /// A lift that closed on `part`: it succeeds unless the part moved relative to the
+    /// fingers from `before` (when they closed) to `after` (the end of the hold) by more than
+    /// the slip or twist bounds.
+    pub(crate) fn held(
+        part: usize,
+        part_name: String,
+        before: &Isometry3<f32>,
+        after: &Isometry3<f32>,
+        closed_width_m: f64,
+        params: &LiftParams,
+    ) -> Self {
+        let moved_m = f64::from((after.translation.vector - before.translation.vector).norm());
+        let rotated_rad = f64::from(before.rotation.angle_to(&after.rotation));
+        let failure = if moved_m > params.max_slip_m {
+            Some(LiftFailure::Slipped { moved_m })
+        } else if rotated_rad > params.max_twist_rad {
+            Some(LiftFailure::Twisted { rotated_rad })
+        } else {
+            None
+        };
+        Self {
+            success: failure.is_none(),
+            part: Some(part),
+            part_name: Some(part_name),
+            failure,
+            moved_m,
+            rotated_rad,
+            closed_width_m,
+        }
+    }
 }
 
 /// The scene's solids for the approach sweep: bin boxes and part hulls, base frame.

@@ -41,6 +41,45 @@ pub struct Part {
     pub hulls: Vec<Vec<[f32; 3]>>,
 }
 
+impl Part {
+    /// The part's narrowest and widest extent over directions, metres: its width between two
+    /// parallel planes touching it (a jaw closing on it along that direction), least and most
+    /// over 2000 directions spread evenly over the sphere (the narrowest within about 0.1 %).
+    /// A jaw whose stroke covers some width in this range fits the part some way.
+    #[must_use]
+    pub fn width_range_m(&self) -> (f64, f64) {
+        const DIRECTIONS: usize = 2000;
+        let vertices: Vec<nalgebra::Vector3<f64>> = self
+            .hulls
+            .iter()
+            .flatten()
+            .map(|v| nalgebra::Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])))
+            .collect();
+        if vertices.is_empty() {
+            return (0.0, 0.0);
+        }
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        let (mut narrowest, mut widest) = (f64::INFINITY, 0.0f64);
+        // A Fibonacci lattice over the upper hemisphere: a width is the same both ways.
+        for k in 0..DIRECTIONS {
+            let z = 1.0 - (k as f64 + 0.5) / DIRECTIONS as f64;
+            let r = (1.0 - z * z).sqrt();
+            let phi = golden * k as f64;
+            let u = nalgebra::Vector3::new(r * phi.cos(), r * phi.sin(), z);
+            let (lo, hi) =
+                vertices
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+                        let d = v.dot(&u);
+                        (lo.min(d), hi.max(d))
+                    });
+            narrowest = narrowest.min(hi - lo);
+            widest = widest.max(hi - lo);
+        }
+        (narrowest, widest)
+    }
+}
+
 /// Why a part could not be made.
 #[derive(Debug, thiserror::Error)]
 pub enum PartError {

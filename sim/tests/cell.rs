@@ -91,3 +91,66 @@ fn closing_beside_the_part_holds_nothing_and_leaves_it_in_the_bin() {
     assert_eq!(cell.parts_left(), 1);
     assert_eq!(cell.scene().parts.len(), 1);
 }
+
+#[test]
+fn the_protocols_pick_lifts_the_part_out_and_parks_the_hand() {
+    let (mut cell, tool, width) = cell_with_a_pin();
+    let home = cell.tool_pose();
+    let outcome = cell
+        .pick(&tool, width, &grasp_sim::LiftParams::default())
+        .unwrap();
+    assert!(outcome.success, "{:?}", outcome.failure);
+    assert_eq!(outcome.part, Some(0));
+    assert_eq!(cell.removed_parts(), &[0]);
+    assert_eq!(cell.parts_left(), 0);
+    assert_eq!(cell.tool_pose(), home);
+    let (_, after) = cell.scan().unwrap();
+    assert!(
+        after.is_empty() || cell.scene().parts.is_empty(),
+        "the lifted pin is gone"
+    );
+}
+
+#[test]
+fn a_pick_that_would_touch_the_part_on_the_way_fails_and_moves_nothing() {
+    let (mut cell, tool, width) = cell_with_a_pin();
+    let before = cell.scene();
+    // 12 mm lower: the fingertips would come down onto the pin's top.
+    let low = above(&tool, -0.012);
+    let outcome = cell
+        .pick(&low, width, &grasp_sim::LiftParams::default())
+        .unwrap();
+    assert!(
+        matches!(
+            outcome.failure,
+            Some(grasp_sim::LiftFailure::ApproachCollision { .. })
+        ),
+        "{outcome:?}"
+    );
+    assert_eq!(cell.parts_left(), 1);
+    assert_eq!(cell.scene().parts, before.parts, "nothing moved");
+    // An impossible width is refused before anything moves.
+    assert!(
+        cell.pick(&tool, 1.0, &grasp_sim::LiftParams::default())
+            .is_err()
+    );
+}
+
+#[test]
+fn a_pick_that_closes_on_nothing_leaves_the_part_in_the_bin() {
+    let (mut cell, tool, width) = cell_with_a_pin();
+    // 6 cm beside the pin, above the floor: nothing between the fingers.
+    let beside = Translation3::new(0.06, 0.06, 0.0) * tool;
+    let outcome = cell
+        .pick(&beside, width, &grasp_sim::LiftParams::default())
+        .unwrap();
+    assert!(
+        matches!(
+            outcome.failure,
+            Some(grasp_sim::LiftFailure::NothingGrasped { .. })
+        ),
+        "{outcome:?}"
+    );
+    assert_eq!(cell.parts_left(), 1);
+    assert!(cell.removed_parts().is_empty());
+}
