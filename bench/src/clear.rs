@@ -177,7 +177,7 @@ pub fn clear_bin(
         let t = Instant::now();
         let grasp = match picker {
             Picker::Planner => {
-                planner_grasp(cloud, gripper, &sim.scene.bin, settings.n, seed, round)?
+                planner_grasp(cloud, gripper, &sim.scene.bin, settings, seed, round)?
             }
             Picker::Naive => top_down_grasp(&cloud, &sim.scene.bin, gripper)
                 .map(|g| (g.base_from_tool, g.width_m, None)),
@@ -230,12 +230,13 @@ pub fn clear_bin(
     Ok(report)
 }
 
-/// The planner's rank-1 grasp on `cloud`: pose, width and the opening it plans.
+/// The planner's rank-1 grasp on `cloud`: pose, width and the opening it plans. The request
+/// declares the execution error the picks will have, as a cell would.
 fn planner_grasp(
     cloud: grasp_planner::PointCloud,
     gripper: &Gripper,
     bin: &grasp_sim::Bin,
-    n: usize,
+    settings: &ClearSettings,
     seed: u64,
     round: usize,
 ) -> anyhow::Result<Option<(Pose, Real, Option<Real>)>> {
@@ -243,11 +244,14 @@ fn planner_grasp(
         return Ok(None);
     }
     let surface = ObjectSurface::new(cloud)?;
-    match plan(
-        &surface,
-        gripper,
-        &request_for(bin, n, round_seed(seed, round)),
-    ) {
+    let request = grasp_planner::PlanRequest {
+        execution_error: grasp_planner::collision::ExecutionError {
+            position_m: settings.execution_noise_m,
+            angle_rad: settings.execution_noise_rad,
+        },
+        ..request_for(bin, settings.n, round_seed(seed, round))
+    };
+    match plan(&surface, gripper, &request) {
         Ok(result) => Ok(result
             .grasps
             .first()

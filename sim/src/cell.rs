@@ -278,7 +278,9 @@ impl SimCell {
                     closed.width_m,
                     params,
                 );
-                if outcome.success && self.hand.held_part(&self.world).0 == Some(part) {
+                // Lifted and held within the bounds: the part is out of the bin, whichever
+                // fingers it touches at this instant.
+                if outcome.success && !self.removed.contains(&part) {
                     self.world.bodies[self.world.part_bodies[part]].set_enabled(false);
                     self.removed.push(part);
                 }

@@ -80,7 +80,9 @@ pub struct PlanRequest {
     /// batch's outcomes before it proposes the next. A request field, not the thread count,
     /// so that the same request gives the same grasps on any machine.
     pub batch_size: usize,
-    /// Seed of every random choice.
+    /// Seed of every random choice. The same request with the same seed gives the same
+    /// grasps, so a caller re-planning an unchanged scene after a failed pick changes it, or
+    /// the failed grasp comes first again.
     pub seed: u64,
     /// Allowed approach directions.
     pub approach: ApproachConstraint,
