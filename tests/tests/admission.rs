@@ -38,19 +38,23 @@ async fn open_call(addr: SocketAddr) -> RawCall {
 
 impl RawCall {
     /// Sends `n` bytes of a message that announces `announced` bytes (a gRPC frame header
-    /// then filler), without ending the stream.
+    /// then filler), without ending the stream. A server that answers (sheds the call)
+    /// before the last byte is sent closes the stream: the sending stops there, and
+    /// [`Self::status`] reads the answer.
     async fn send_partial(&mut self, announced: u32, n: usize) {
         let mut data = vec![0u8; 5 + n];
         data[1..5].copy_from_slice(&announced.to_be_bytes());
         self.send.reserve_capacity(data.len());
         let mut data = bytes::Bytes::from(data);
         while !data.is_empty() {
-            let granted = std::future::poll_fn(|cx| self.send.poll_capacity(cx))
-                .await
-                .expect("capacity")
-                .expect("stream open");
+            let Some(Ok(granted)) = std::future::poll_fn(|cx| self.send.poll_capacity(cx)).await
+            else {
+                return;
+            };
             let chunk = data.split_to(granted.min(data.len()));
-            self.send.send_data(chunk, false).expect("send data");
+            if self.send.send_data(chunk, false).is_err() {
+                return;
+            }
         }
     }
 
