@@ -279,22 +279,34 @@ impl PointCloud {
         let k = k.min(self.len());
         // Written in place, chunk by chunk: one allocation, however many chunks.
         let mut normals = vec![Vector3::zeros(); self.len()];
-        normals
+        // The silhouette points and their neighbours, kept from this pass for the orientation
+        // pass (in point order: the chunks are collected in order).
+        let silhouette: Vec<(usize, Vec<usize>)> = normals
             .par_chunks_mut(NORMALS_CHUNK)
             .zip(self.points.par_chunks(NORMALS_CHUNK))
-            .try_for_each(|(out, chunk)| {
+            .enumerate()
+            .map(|(c, (out, chunk))| {
                 if let Some(why) = cancel.check() {
                     return Err(CloudError::Stopped(why));
                 }
-                for (n_out, p) in out.iter_mut().zip(chunk) {
+                let mut unsure = Vec::new();
+                for (j, (n_out, p)) in out.iter_mut().zip(chunk).enumerate() {
                     let neighbours = index.nearest_n(p, k);
                     let n = pca_normal(neighbours.iter().map(|&i| &self.points[i]));
                     let to_view = viewpoint - p;
                     *n_out = if n.dot(&to_view) < 0.0 { -n } else { n };
+                    if to_view
+                        .try_normalize(1e-9)
+                        .is_some_and(|v| n.dot(&v).abs() < SILHOUETTE_COS)
+                    {
+                        unsure.push((c * NORMALS_CHUNK + j, neighbours));
+                    }
                 }
-                Ok(())
-            })?;
-        orient_silhouette(&self.points, &mut normals, index, k, viewpoint, cancel)?;
+                Ok(unsure)
+            })
+            .collect::<Result<Vec<_>, _>>()?
+            .concat();
+        orient_silhouette(&mut normals, &silhouette, cancel)?;
         self.normals = Some(normals);
         Ok(())
     }
@@ -350,42 +362,20 @@ const ORIENTATION_MIN_COS: f32 = 0.5;
 /// starting from the normals the viewpoint orients with confidence, each silhouette normal
 /// takes the side of the neighbour it is most nearly parallel to, best-aligned first (the
 /// minimum-spanning-tree propagation of Hoppe et al., 1992, seeded by the viewpoint). A
-/// silhouette normal reached across no smooth edge keeps the viewpoint's side. Deterministic:
-/// the neighbour queries run in parallel, the propagation in one order.
+/// silhouette normal reached across no smooth edge keeps the viewpoint's side.
+/// `silhouette` holds each silhouette point with the neighbours its normal was estimated
+/// from, in point order; the propagation runs in one order, so the result is deterministic.
+/// `cancel` is checked every [`NORMALS_CHUNK`] orientations.
 fn orient_silhouette(
-    points: &[Point3<f32>],
     normals: &mut [Vector3<f32>],
-    index: &PointIndex,
-    k: usize,
-    viewpoint: Point3<f32>,
+    silhouette: &[(usize, Vec<usize>)],
     cancel: &crate::cancel::Cancel,
 ) -> Result<(), CloudError> {
     use std::cmp::Reverse;
     use std::collections::{BinaryHeap, HashMap};
 
-    let unsure: Vec<usize> = (0..points.len())
-        .filter(|&i| {
-            (viewpoint - points[i])
-                .try_normalize(1e-9)
-                .is_some_and(|v| normals[i].dot(&v).abs() < SILHOUETTE_COS)
-        })
-        .collect();
-    if unsure.is_empty() {
-        return Ok(());
-    }
-    let neighbours: Vec<Vec<usize>> = unsure
-        .par_chunks(NORMALS_CHUNK)
-        .map(|chunk| {
-            if let Some(why) = cancel.check() {
-                return Err(CloudError::Stopped(why));
-            }
-            Ok(chunk
-                .iter()
-                .map(|&i| index.nearest_n(&points[i], k))
-                .collect::<Vec<_>>())
-        })
-        .collect::<Result<Vec<_>, _>>()?
-        .concat();
+    let unsure: Vec<usize> = silhouette.iter().map(|(i, _)| *i).collect();
+    let neighbours: Vec<&[usize]> = silhouette.iter().map(|(_, n)| n.as_slice()).collect();
     let slot: HashMap<usize, usize> = unsure.iter().enumerate().map(|(s, &i)| (i, s)).collect();
     let mut oriented = vec![false; unsure.len()];
     // (alignment as ordered bits, the slot to orient (lowest first on ties), the neighbour
@@ -398,22 +388,29 @@ fn orient_silhouette(
         }
     };
     for (s, list) in neighbours.iter().enumerate() {
-        for &j in list {
+        for &j in *list {
             if !slot.contains_key(&j) {
                 offer(&mut heap, s, j, normals);
             }
         }
     }
+    let mut done = 0usize;
     while let Some((_, Reverse(s), from)) = heap.pop() {
         if oriented[s] {
             continue;
         }
         oriented[s] = true;
+        done += 1;
+        if done.is_multiple_of(NORMALS_CHUNK)
+            && let Some(why) = cancel.check()
+        {
+            return Err(CloudError::Stopped(why));
+        }
         let i = unsure[s];
         if normals[i].dot(&normals[from]) < 0.0 {
             normals[i] = -normals[i];
         }
-        for &j in &neighbours[s] {
+        for &j in neighbours[s] {
             if let Some(&t) = slot.get(&j)
                 && !oriented[t]
             {

@@ -677,7 +677,7 @@ fn ipfo(
     width: &mut Real,
 ) -> Option<Real> {
     let alpha = params.normal_weight_m;
-    let mut previous = Real::INFINITY;
+    let (mut previous, mut last) = (Real::INFINITY, Real::INFINITY);
     for _ in 0..params.ipfo_iterations {
         if move_jaw {
             finger_step(gripper, pairs, pose, width);
@@ -686,16 +686,17 @@ fn ipfo(
             return None;
         }
         // Stop when the error no longer changes.
-        let e = pair_error(gripper, pairs, pose, *width, alpha);
-        if !e.is_finite() {
+        last = pair_error(gripper, pairs, pose, *width, alpha);
+        if !last.is_finite() {
             return None;
         }
-        if (previous - e).abs() <= 1e-3 * e + 1e-12 {
+        if (previous - last).abs() <= 1e-3 * last + 1e-12 {
             break;
         }
-        previous = e;
+        previous = last;
     }
-    Some(previous.min(pair_error(gripper, pairs, pose, *width, alpha)))
+    // The error at the result was computed by the last round: no pass more over the pairs.
+    Some(previous.min(last))
 }
 
 /// Finger step, (R, t) fixed: residual `H_i + K_i·Δ` with `H_i = (p̂_i − q_i)·n_q` and
