@@ -24,6 +24,7 @@ pub use lift::{LiftError, LiftFailure, LiftOutcome, LiftParams, lift_test};
 pub use mesh::{Mesh, MeshError};
 pub use parts::{Part, PartError};
 pub use scene::{Bin, PlacedPart, Preset, SceneError, UnknownPreset};
+pub use world::FRICTION;
 
 /// What to generate.
 #[derive(Debug, Clone, PartialEq)]

@@ -163,6 +163,12 @@ pub enum LiftError {
 const CONTACT_BALL_M: f32 = 0.0005;
 /// Mass of each finger, kg.
 const FINGER_MASS_KG: f32 = 0.05;
+/// The finger motor's damping, N·s/m, in rapier's force-based model: its force is this times
+/// the shortfall from the commanded speed, so a finger stalled on a part pushes with the
+/// force bound (28 N at 0.05 m/s takes 560). Rapier's default, acceleration-based model
+/// scales the damping by the finger's 50 g: at 1e3 a stalled finger pushed with 2.5 N
+/// whatever the bound, and parts slid out of the grip on the lift.
+const MOTOR_DAMPING_N_S_PER_M: f32 = 1e5;
 
 /// Runs the lift test of the grasp `base_from_tool` at `width_m`.
 pub fn lift_test(
@@ -557,7 +563,8 @@ impl Hand {
             let s_closed = (m * closed_from_d0_m) as f32;
             let joint = PrismaticJointBuilder::new(axis)
                 .limits([s_closed.min(s_open), s_open.max(s_closed)])
-                .motor_velocity(0.0, 1e3)
+                .motor_model(MotorModel::ForceBased)
+                .motor_velocity(0.0, MOTOR_DAMPING_N_S_PER_M)
                 .motor_max_force(grip_force_n as f32)
                 .contacts_enabled(false);
             let joint = world.insert_joint(palm, handle, joint);
@@ -634,7 +641,11 @@ impl SpawnedHand {
             if let Some(joint) = world.joint_mut(f.joint) {
                 joint
                     .set_limits(JointAxis::LinX, [(m * lo) as f32, (m * hi) as f32])
-                    .set_motor_velocity(JointAxis::LinX, (speed_m_s * m) as f32, 1e3);
+                    .set_motor_velocity(
+                        JointAxis::LinX,
+                        (speed_m_s * m) as f32,
+                        MOTOR_DAMPING_N_S_PER_M,
+                    );
             }
         }
     }

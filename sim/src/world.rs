@@ -8,7 +8,7 @@ use crate::scene::{Bin, PlacedPart};
 /// Physics step, seconds. Small parts (a 10 mm dowel) need 240 Hz not to tunnel.
 pub(crate) const DT_S: f32 = 1.0 / 240.0;
 /// Friction coefficient between parts, bin and fingers.
-pub(crate) const FRICTION: f32 = 0.6;
+pub const FRICTION: f32 = 0.6;
 /// The typical size of a part, for rapier's length-dependent tolerances, metres.
 const LENGTH_UNIT_M: f32 = 0.05;
 /// Restitution: industrial parts barely bounce.

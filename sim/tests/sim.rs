@@ -10,7 +10,7 @@
 use grasp_planner::math::{Point3, Vector3, pose_from_axes};
 use grasp_sim::io::{ply_bytes, read_scene_dir, write_scene_dir};
 use grasp_sim::{
-    BIN_LABEL, LiftFailure, LiftParams, Preset, Scene, SceneConfig, SceneMesh, SimScene,
+    BIN_LABEL, FRICTION, LiftFailure, LiftParams, Preset, Scene, SceneConfig, SceneMesh, SimScene,
     generate_scene, lift_test,
 };
 use nalgebra::Isometry3;
@@ -242,6 +242,35 @@ fn a_good_grasp_lifts_and_a_missed_or_weak_one_fails() {
 
     // A width the gripper cannot reach is an error, not a failure.
     assert!(lift_test(&sim.scene, &gripper, &tool, 0.05, &params).is_err());
+}
+
+/// A grip carries its part by friction: two fingers pressing with `F` hold a part of weight
+/// `W` through the lift when `2µF` is well above `W`, and let it slip when `2µF` is below `W`.
+/// (With rapier's acceleration-based motor a stalled finger pushed with 2.5 N whatever the
+/// bound, and this rod slid out of the flat pads at the default 28 N.)
+#[test]
+fn the_grip_force_bound_decides_whether_friction_carries_the_part() {
+    let sim = scene_of(Preset::Single, 4, &["rod_d20"]);
+    let gripper = grasp_planner::catalogue::builtin("flat").unwrap();
+    let (tool, width) = top_grasp_on_pin(&sim.scene);
+    let weight_n = sim.scene.parts[0].part.mass_kg * 9.81;
+    let carrying_n = weight_n / (2.0 * f64::from(FRICTION));
+    let params = LiftParams::default();
+    assert!(params.grip_force_n > 5.0 * carrying_n, "{carrying_n} N");
+
+    let held = lift_test(&sim.scene, &gripper, &tool, width, &params).unwrap();
+    assert!(held.success, "{:?}", held.failure);
+    assert!(held.moved_m < 0.005, "{held:?}");
+
+    let weak = LiftParams {
+        grip_force_n: 0.5 * carrying_n,
+        ..params
+    };
+    let slipped = lift_test(&sim.scene, &gripper, &tool, width, &weak).unwrap();
+    assert!(
+        matches!(slipped.failure, Some(LiftFailure::Slipped { .. })),
+        "{slipped:?}"
+    );
 }
 
 #[test]
