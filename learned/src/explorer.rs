@@ -5,7 +5,6 @@ use grasp_planner::math::Real;
 use grasp_planner::plan::{
     Feedback, Outcome, Proposal, SameGrasp, Scene, over_known_grasp, start_near,
 };
-use grasp_planner::render::render_height_map;
 use grasp_planner::{
     Bandit, Explorer, Grasp, Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult,
     plan_with_explorer,
@@ -149,15 +148,8 @@ fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
     if scene.out_of_time() {
         return Ok(Vec::new());
     }
-    let map = render_height_map(
-        scene.surface.cloud(),
-        &scene.region,
-        &scene.request.approach.direction,
-        info.pixel_m,
-        crate::input::BORDER_PX,
-        crate::input::MAX_PIXELS,
-    )
-    .map_err(|e| ModelError::Scene(e.to_string()))?;
+    let map = crate::input::render_scene(scene, info.pixel_m)
+        .map_err(|e| ModelError::Scene(e.to_string()))?;
     if scene.out_of_time() {
         return Ok(Vec::new());
     }

@@ -25,6 +25,23 @@ pub const MAX_PIXELS: u64 = 320 * 320;
 /// Normalised heights are clamped to this magnitude.
 pub const HEIGHT_CLAMP: f32 = 3.0;
 
+/// The height map of a prepared scene as the network sees it: the region of interest viewed
+/// along the approach at `pixel_m` a pixel, with the rendered border, within [`MAX_PIXELS`].
+/// Inference, the training set and experience all render through this.
+pub fn render_scene(
+    scene: &grasp_planner::plan::Scene<'_>,
+    pixel_m: f64,
+) -> Result<HeightMap, grasp_planner::render::HeightMapError> {
+    grasp_planner::render::render_height_map(
+        scene.surface.cloud(),
+        &scene.region,
+        &scene.request.approach.direction,
+        pixel_m,
+        BORDER_PX,
+        MAX_PIXELS,
+    )
+}
+
 /// The input channels of `map`, `[CHANNELS][height][width]` row-major, heights divided by
 /// `height_scale_m`.
 #[must_use]

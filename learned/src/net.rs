@@ -13,7 +13,7 @@ use crate::input::{BORDER_PX, CHANNELS};
 
 // The rendered border covers half the receptive field (see `input::BORDER_PX`).
 const _: () = assert!(Fcn::RECEPTIVE_FIELD_PX / 2 <= BORDER_PX as usize);
-use crate::model::{ModelInfo, OUTPUTS};
+use crate::model::{ModelError, ModelInfo, OUTPUTS};
 use crate::onnx;
 
 /// One convolution: `out_channels` filters of `kernel × kernel` taps spaced `dilation` pixels
@@ -208,6 +208,97 @@ impl Fcn {
     }
 }
 
+impl Fcn {
+    /// The network an ONNX model of [`Fcn::to_onnx`]'s form holds: a chain of `Conv` nodes,
+    /// each optionally followed by a `Relu`, with their weights as float initializers. This is
+    /// how a shipped model is read back to be fine-tuned; any other graph is refused.
+    pub fn from_onnx(bytes: &[u8]) -> Result<Self, ModelError> {
+        let bad = |why: String| ModelError::NotOnnx(format!("not an explorer network: {why}"));
+        let model =
+            onnx::ModelProto::decode(bytes).map_err(|e| ModelError::NotOnnx(e.to_string()))?;
+        let graph = model.graph.ok_or_else(|| bad("no graph".into()))?;
+        let tensor = |name: &str, len: usize| -> Result<Vec<f32>, ModelError> {
+            let t = graph
+                .initializer
+                .iter()
+                .find(|t| t.name == name)
+                .ok_or_else(|| bad(format!("no initializer {name}")))?;
+            if t.data_type != onnx::FLOAT || t.raw_data.len() != 4 * len {
+                return Err(bad(format!("initializer {name} is not {len} raw floats")));
+            }
+            Ok(t.raw_data
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect())
+        };
+        let mut layers: Vec<ConvLayer> = Vec::new();
+        let mut input = crate::model::INPUT_NAME.to_owned();
+        let mut in_channels = CHANNELS;
+        for node in &graph.node {
+            if node.input.first() != Some(&input) || node.output.len() != 1 {
+                return Err(bad(format!(
+                    "node {} is not the next link of the chain",
+                    node.name
+                )));
+            }
+            match node.op_type.as_str() {
+                "Relu" => {
+                    let last = layers
+                        .last_mut()
+                        .filter(|l| !l.relu)
+                        .ok_or_else(|| bad(format!("{} follows no convolution", node.name)))?;
+                    last.relu = true;
+                }
+                "Conv" => {
+                    let ints = |key: &str| {
+                        node.attribute
+                            .iter()
+                            .find(|a| a.name == key)
+                            .map_or(&[][..], |a| a.ints.as_slice())
+                    };
+                    let (kernel, dilation) = match (ints("kernel_shape"), ints("dilations")) {
+                        ([k, k2], [d, d2])
+                            if k == k2
+                                && d == d2
+                                && k % 2 == 1
+                                && (1..=15).contains(k)
+                                && (1..=64).contains(d) =>
+                        {
+                            (*k as usize, *d as usize)
+                        }
+                        _ => return Err(bad(format!("{} is not a square odd kernel", node.name))),
+                    };
+                    let [_, w, b] = node.input.as_slice() else {
+                        return Err(bad(format!("{} has no weight and bias", node.name)));
+                    };
+                    let bias_len = graph
+                        .initializer
+                        .iter()
+                        .find(|t| &t.name == b)
+                        .map_or(0, |t| t.raw_data.len() / 4);
+                    if bias_len == 0 || bias_len > 1024 {
+                        return Err(bad(format!("{} has no usable bias", node.name)));
+                    }
+                    let mut layer =
+                        ConvLayer::zeros(in_channels, bias_len, kernel, dilation, false);
+                    layer.weights = tensor(w, layer.weights.len())?;
+                    layer.bias = tensor(b, bias_len)?;
+                    in_channels = bias_len;
+                    layers.push(layer);
+                }
+                other => return Err(bad(format!("unexpected {other} node"))),
+            }
+            input.clone_from(&node.output[0]);
+        }
+        if layers.is_empty() || in_channels != OUTPUTS || input != crate::model::OUTPUT_NAME {
+            return Err(bad(format!(
+                "the chain does not end in {OUTPUTS} output maps"
+            )));
+        }
+        Ok(Self { layers })
+    }
+}
+
 impl ConvLayer {
     /// A layer of zero weights and biases.
     #[must_use]
@@ -259,5 +350,59 @@ fn symbol(name: &str) -> onnx::Dimension {
     onnx::Dimension {
         dim_value: None,
         dim_param: Some(name.into()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn info() -> ModelInfo {
+        ModelInfo {
+            gripper: "default".into(),
+            pixel_m: 0.0027,
+            height_scale_m: 0.05,
+            trained_on: "test".into(),
+        }
+    }
+
+    #[test]
+    fn a_network_reads_back_from_its_onnx_exactly() {
+        let mut net = Fcn::standard();
+        for (l, layer) in net.layers.iter_mut().enumerate() {
+            for (i, w) in layer.weights.iter_mut().enumerate() {
+                *w = ((i * 7 + l * 13) % 23) as f32 / 23.0 - 0.5;
+            }
+            for (i, b) in layer.bias.iter_mut().enumerate() {
+                *b = i as f32 * 0.01 - 0.05;
+            }
+        }
+        let back = Fcn::from_onnx(&net.to_onnx(&info())).unwrap();
+        assert_eq!(back, net);
+    }
+
+    #[test]
+    fn the_shipped_model_reads_back_and_other_graphs_are_refused() {
+        let shipped = include_bytes!("../../models/default.onnx");
+        let net = Fcn::from_onnx(shipped).unwrap();
+        assert_eq!(net.parameters(), 4420);
+        assert_eq!(net.receptive_field_px(), Fcn::RECEPTIVE_FIELD_PX);
+
+        assert!(matches!(
+            Fcn::from_onnx(b"not a model"),
+            Err(ModelError::NotOnnx(_))
+        ));
+        // A graph whose last layer does not give the output maps.
+        let mut short = Fcn::standard();
+        short.layers.pop();
+        let err = Fcn::from_onnx(&short.to_onnx(&info())).unwrap_err();
+        assert!(err.to_string().contains("output maps"), "{err}");
+        // A weight tensor of the wrong size.
+        let mut model = onnx::ModelProto::decode(&Fcn::standard().to_onnx(&info())[..]).unwrap();
+        if let Some(g) = model.graph.as_mut() {
+            g.initializer[0].raw_data.truncate(8);
+        }
+        let err = Fcn::from_onnx(&model.encode_to_vec()).unwrap_err();
+        assert!(err.to_string().contains("conv0.weight"), "{err}");
     }
 }

@@ -260,6 +260,17 @@ fn yes() -> bool {
 pub struct StoreConfig {
     /// The SQLite file (relative paths from the cell description's folder).
     pub path: PathBuf,
+    /// A folder to keep each planned cloud in (`HASH.ply`, the attempt's `cloud_hash`), so
+    /// that `grasp-train experience` can learn from the attempts; unset: clouds are not kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub clouds_dir: Option<PathBuf>,
+    /// The newest this-many clouds stay in `clouds_dir` (about 0.9 MB each at 36k points).
+    #[serde(default = "default_keep_clouds")]
+    pub keep_clouds: usize,
+}
+
+fn default_keep_clouds() -> usize {
+    2000
 }
 
 /// When to stop.
@@ -374,6 +385,9 @@ impl CellConfig {
             }
         };
         resolve(&mut self.store.path);
+        if let Some(dir) = &mut self.store.clouds_dir {
+            resolve(dir);
+        }
         if let Some(file) = &mut self.gripper.file {
             resolve(file);
         }
@@ -393,6 +407,9 @@ impl CellConfig {
         self.validate_server()?;
         if self.store.path.as_os_str().is_empty() {
             return Err(bad("store.path", "\"\"", "a file path".into()));
+        }
+        if self.store.clouds_dir.is_some() && self.store.keep_clouds == 0 {
+            return Err(bad("store.keep_clouds", 0, "at least 1".into()));
         }
         let p = &self.picking;
         if p.max_failures_in_a_row == 0 {
@@ -825,6 +842,13 @@ mod tests {
             ),
             ("server.max_grasps", Box::new(|c| c.server.max_grasps = 0)),
             ("store.path", Box::new(|c| c.store.path = PathBuf::new())),
+            (
+                "store.keep_clouds",
+                Box::new(|c| {
+                    c.store.clouds_dir = Some(PathBuf::from("clouds"));
+                    c.store.keep_clouds = 0;
+                }),
+            ),
             (
                 "picking.max_failures_in_a_row",
                 Box::new(|c| c.picking.max_failures_in_a_row = 0),

@@ -41,7 +41,7 @@ use crate::gripper::{Gripper, GripperError, GripperState, JawMove, Robotiq2f};
 use crate::ops::{AgentStatus, Phase};
 use crate::rmi::{RmiDriver, RmiError};
 use crate::robot::{Motion, Robot};
-use crate::store::{NewAttempt, Outcome, Store, cloud_hash};
+use crate::store::{CloudArchive, NewAttempt, Outcome, Store, StoredGrasp, cloud_hash};
 
 /// Reconnection tries after a fault before the agent gives up.
 const RECOVERY_TRIES: u32 = 5;
@@ -68,6 +68,9 @@ pub enum AgentError {
     /// The experience store failed.
     #[error(transparent)]
     Store(#[from] crate::store::StoreError),
+    /// The folder for kept clouds could not be made.
+    #[error(transparent)]
+    Clouds(#[from] crate::store::CloudArchiveError),
     /// The cameras failed.
     #[error(transparent)]
     Capture(#[from] crate::camera::CaptureError),
@@ -335,6 +338,8 @@ pub struct Agent {
     cameras: Cameras,
     client: GraspClient,
     store: Store,
+    /// Where each planned cloud is kept, when the cell description asks for it.
+    clouds: Option<CloudArchive>,
     stop: Arc<AtomicBool>,
     status: Arc<AgentStatus>,
     /// The capture the pick under way started from (reset by each delivery).
@@ -352,6 +357,10 @@ impl Agent {
         cameras: Cameras,
     ) -> Result<Self, AgentError> {
         let store = Store::open(&cell.store.path)?;
+        let clouds = match &cell.store.clouds_dir {
+            Some(dir) => Some(CloudArchive::open(dir, cell.store.keep_clouds)?),
+            None => None,
+        };
         let timeout = Duration::from_secs_f64(cell.robot.command_timeout_s);
         let client = connect_client(&cell).await?;
         let mut robot = open_session(&cell, rmi_addr).await?;
@@ -394,6 +403,7 @@ impl Agent {
             cameras,
             client,
             store,
+            clouds,
             stop: Arc::new(AtomicBool::new(false)),
             status: Arc::new(AgentStatus::new()),
             cycle_from: None,
@@ -441,6 +451,10 @@ impl Agent {
             };
             if bin_is_empty(&self.cell, &cloud) {
                 break StopReason::BinEmpty;
+            }
+            // Kept for training; a cloud that cannot be kept costs a sample, not the pick.
+            if let Some(Err(e)) = self.clouds.as_ref().map(|a| a.keep(&cloud)) {
+                tracing::warn!(error = %e, "the cloud was not kept");
             }
             // Plan.
             tally.plans += 1;
@@ -1162,28 +1176,23 @@ async fn open_session(cell: &CellConfig, rmi_addr: SocketAddr) -> Result<RmiDriv
     Ok(robot)
 }
 
-/// The grasps as stored: ranks, base-frame poses, widths and scores.
+/// The grasps as stored ([`StoredGrasp`]): ranks, base-frame poses, widths and scores.
 fn grasps_json(grasps: &[v1::Grasp]) -> Value {
     let pose = |p: Option<&v1::Pose>| {
         p.and_then(|p| grasp_proto::convert::pose("pose", p).ok())
-            .map(|p| {
-                serde_json::to_value(crate::cell::PoseConfig::from_pose(&p)).unwrap_or(Value::Null)
-            })
+            .map(|p| crate::cell::PoseConfig::from_pose(&p))
     };
-    Value::Array(
-        grasps
-            .iter()
-            .map(|g| {
-                json!({
-                    "rank": g.rank,
-                    "base_from_tool": pose(g.scene_from_tool.as_ref()),
-                    "pregrasp": pose(g.pregrasp.as_ref()),
-                    "width_m": g.width_m,
-                    "open_width_m": g.open_width_m,
-                    "score": g.score,
-                    "fitting_error": g.fitting_error,
-                })
-            })
-            .collect(),
-    )
+    let stored: Vec<StoredGrasp> = grasps
+        .iter()
+        .map(|g| StoredGrasp {
+            rank: g.rank,
+            base_from_tool: pose(g.scene_from_tool.as_ref()),
+            pregrasp: pose(g.pregrasp.as_ref()),
+            width_m: g.width_m,
+            open_width_m: g.open_width_m,
+            score: g.score,
+            fitting_error: g.fitting_error,
+        })
+        .collect();
+    serde_json::to_value(stored).unwrap_or(Value::Null)
 }

@@ -8,12 +8,17 @@
 //! cause, the plan and execution times, and the faults met on the way, each as JSON.
 
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::{SystemTime, UNIX_EPOCH};
+
+use grasp_planner::PointCloud;
+use grasp_sim::Bin;
 
 use rusqlite::{Connection, params};
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
+
+use crate::cell::PoseConfig;
 
 /// Why the store failed.
 #[derive(Debug, thiserror::Error)]
@@ -312,9 +317,145 @@ impl Store {
     }
 }
 
+/// A grasp as stored in [`Attempt::grasps`] (written by the pick loop, read for training).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoredGrasp {
+    /// Its rank in the plan, 1 = best.
+    pub rank: u32,
+    /// The grasp pose in the robot base frame (`None`: the server's pose did not decode).
+    pub base_from_tool: Option<PoseConfig>,
+    /// The pre-grasp pose, base frame.
+    pub pregrasp: Option<PoseConfig>,
+    /// Jaw width at contact, metres.
+    pub width_m: f64,
+    /// The jaw's opening for the approach, metres.
+    pub open_width_m: f64,
+    /// The planner's score.
+    pub score: f64,
+    /// The fit's error.
+    pub fitting_error: f64,
+}
+
+impl Attempt {
+    /// The grasp executed, if the attempt executed one and it is stored whole.
+    #[must_use]
+    pub fn executed_grasp(&self) -> Option<StoredGrasp> {
+        let k = self.executed?;
+        serde_json::from_value(self.grasps.get(k)?.clone()).ok()
+    }
+
+    /// The bin the plan was asked for, as the request recorded it.
+    #[must_use]
+    pub fn bin(&self) -> Option<Bin> {
+        serde_json::from_value(self.request.get("bin")?.clone()).ok()
+    }
+
+    /// The catalogue name of the gripper the plan was asked for (`None`: a gripper file).
+    #[must_use]
+    pub fn gripper_name(&self) -> Option<&str> {
+        self.request.get("gripper")?.get("name")?.as_str()
+    }
+}
+
+/// Clouds kept beside the store, one binary PLY per planned cloud named by its
+/// [`cloud_hash`], so that an attempt can be replayed (and a model trained on it). Only the
+/// newest `keep` files stay: a 36k-point cloud is about 0.9 MB.
+pub struct CloudArchive {
+    dir: PathBuf,
+    keep: usize,
+}
+
+/// Why a kept cloud could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum CloudArchiveError {
+    /// The file system failed.
+    #[error("cloud archive {path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The file is not a readable cloud.
+    #[error("cloud archive: {0}")]
+    Read(#[from] grasp_client::cloud_file::CloudFileError),
+    /// The file holds another cloud than its name says.
+    #[error("cloud archive {path}: the cloud in it hashes to {found}")]
+    Mismatch {
+        /// The file.
+        path: String,
+        /// Its cloud's hash.
+        found: String,
+    },
+}
+
+impl CloudArchive {
+    /// The archive in `dir` (created if missing) keeping the newest `keep` clouds.
+    pub fn open(dir: &Path, keep: usize) -> Result<Self, CloudArchiveError> {
+        std::fs::create_dir_all(dir).map_err(|source| CloudArchiveError::Io {
+            path: dir.display().to_string(),
+            source,
+        })?;
+        Ok(Self {
+            dir: dir.to_owned(),
+            keep: keep.max(1),
+        })
+    }
+
+    /// Where the cloud of hash `hash` is kept in `dir`.
+    #[must_use]
+    pub fn path_of(dir: &Path, hash: &str) -> PathBuf {
+        dir.join(format!("{hash}.ply"))
+    }
+
+    /// Writes `cloud` (beside its final name, then renamed, so a reader never sees half a
+    /// file) unless it is there already, then drops the oldest files over the limit.
+    pub fn keep(&self, cloud: &PointCloud) -> Result<PathBuf, CloudArchiveError> {
+        let path = Self::path_of(&self.dir, &cloud_hash(cloud));
+        let io = |path: &Path| {
+            let path = path.display().to_string();
+            move |source| CloudArchiveError::Io { path, source }
+        };
+        if !path.exists() {
+            let tmp = path.with_extension("ply.tmp");
+            grasp_client::cloud_file::write_ply(&tmp, cloud).map_err(io(&tmp))?;
+            std::fs::rename(&tmp, &path).map_err(io(&path))?;
+        }
+        let mut kept: Vec<(SystemTime, PathBuf)> = std::fs::read_dir(&self.dir)
+            .map_err(io(&self.dir))?
+            .filter_map(Result::ok)
+            .filter(|e| e.path().extension().is_some_and(|x| x == "ply"))
+            .filter_map(|e| Some((e.metadata().ok()?.modified().ok()?, e.path())))
+            .collect();
+        if kept.len() > self.keep {
+            kept.sort();
+            for (_, old) in &kept[..kept.len() - self.keep] {
+                if *old != path {
+                    std::fs::remove_file(old).map_err(io(old))?;
+                }
+            }
+        }
+        Ok(path)
+    }
+
+    /// The cloud of hash `hash` kept in `dir`, checked against its hash.
+    pub fn read(dir: &Path, hash: &str) -> Result<PointCloud, CloudArchiveError> {
+        let path = Self::path_of(dir, hash);
+        let cloud = grasp_client::cloud_file::read_cloud(&path)?;
+        let found = cloud_hash(&cloud);
+        if found != hash {
+            return Err(CloudArchiveError::Mismatch {
+                path: path.display().to_string(),
+                found,
+            });
+        }
+        Ok(cloud)
+    }
+}
+
 /// FNV-1a 64 of a cloud's point coordinates (their f32 bytes, little-endian), hex.
 #[must_use]
-pub fn cloud_hash(cloud: &grasp_planner::PointCloud) -> String {
+pub fn cloud_hash(cloud: &PointCloud) -> String {
     let mut hash: u64 = 0xcbf2_9ce4_8422_2325;
     for p in cloud.points() {
         for c in [p.x, p.y, p.z] {
@@ -391,5 +532,44 @@ mod tests {
         assert_eq!(cloud_hash(&a), cloud_hash(&a.clone()));
         assert_ne!(cloud_hash(&a), cloud_hash(&b));
         assert_eq!(cloud_hash(&a).len(), 16);
+    }
+
+    #[test]
+    fn kept_clouds_read_back_by_hash_and_only_the_newest_stay() {
+        let dir = std::env::temp_dir().join(format!("grasp-agent-archive-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let archive = CloudArchive::open(&dir, 2).unwrap();
+        let clouds: Vec<PointCloud> = (0..3)
+            .map(|k| {
+                let x = k as f32 * 0.01;
+                PointCloud::new(vec![
+                    nalgebra::Point3::new(x, 0.0, 0.0),
+                    nalgebra::Point3::new(x, 0.5, 0.25),
+                ])
+                .unwrap()
+            })
+            .collect();
+        let mut paths = Vec::new();
+        for cloud in &clouds {
+            paths.push(archive.keep(cloud).unwrap());
+            // Distinct modification times, oldest first.
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        assert!(
+            !paths[0].exists(),
+            "the oldest cloud is dropped over the limit"
+        );
+        for cloud in &clouds[1..] {
+            let back = CloudArchive::read(&dir, &cloud_hash(cloud)).unwrap();
+            assert_eq!(back.points(), cloud.points());
+        }
+        // A file whose cloud is not the one its name says is refused.
+        std::fs::copy(&paths[1], CloudArchive::path_of(&dir, "0000000000000000")).unwrap();
+        assert!(matches!(
+            CloudArchive::read(&dir, "0000000000000000"),
+            Err(CloudArchiveError::Mismatch { .. })
+        ));
+        assert!(CloudArchive::read(&dir, "ffffffffffffffff").is_err());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

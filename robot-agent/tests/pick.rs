@@ -24,7 +24,7 @@ use grasp_agent::cell::{CellConfig, GripperDriver};
 use grasp_agent::pick::{Agent, StopReason, Summary};
 use grasp_agent::rmi::sim::Faults;
 use grasp_agent::sim_cell::SimulatedCell;
-use grasp_agent::store::{Attempt, Outcome};
+use grasp_agent::store::{Attempt, CloudArchive, Outcome};
 use grasp_sim::Preset;
 
 /// The planning server in this process; stops when dropped.
@@ -137,9 +137,26 @@ fn check_stored_once(summary: &Summary, attempts: &[Attempt]) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_light_bin_is_cleared_through_the_server_and_the_simulators() {
     let server = start_server().await;
-    let cell = sim_cell(&server, "light", Preset::Light, 3);
+    let mut cell = sim_cell(&server, "light", Preset::Light, 3);
+    let clouds = std::env::temp_dir().join(format!("grasp-agent-clouds-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&clouds);
+    cell.store.clouds_dir = Some(clouds.clone());
     let (summary, attempts, parts, left) = run(cell).await;
     check_stored_once(&summary, &attempts);
+    // Every attempt's cloud is kept under its hash, and reads back as that cloud.
+    for a in &attempts {
+        let cloud = CloudArchive::read(&clouds, &a.cloud_hash).unwrap();
+        assert_eq!(cloud.len(), a.cloud_points);
+        assert!(a.bin().is_some() && a.gripper_name() == Some("default"));
+    }
+    for a in attempts.iter().filter(|a| a.executed.is_some()) {
+        let grasp = a.executed_grasp().unwrap();
+        assert!(
+            grasp.base_from_tool.is_some() && grasp.width_m > 0.0,
+            "{grasp:?}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&clouds);
     assert_eq!(summary.stop, StopReason::BinEmpty, "{summary}");
     assert_eq!(left, 0, "{summary}");
     // Every part left the cell through a pick: delivered, or dropped by the fingers on the

@@ -9,7 +9,7 @@ use grasp_bench::planning::{request_for, scene_config};
 use grasp_learned::input::input_channels;
 use grasp_planner::math::{Point3, Real, Vector3};
 use grasp_planner::plan::{Feedback, Outcome, Proposal, Scene, start_near};
-use grasp_planner::render::{HeightMap, render_height_map};
+use grasp_planner::render::HeightMap;
 use grasp_planner::{Bandit, Cancel, Explorer, Grasp, Gripper, ObjectSurface, plan_with_explorer};
 use grasp_sim::{LiftParams, Preset, generate_scene, lift_test};
 use rand::{Rng, SeedableRng};
@@ -108,6 +108,32 @@ pub struct Dataset {
     pub scenes: Vec<SceneRecord>,
 }
 
+impl Dataset {
+    /// Whether this data is for `gripper` rendered at `pixel_m` with heights over
+    /// `height_scale_m` (as a model's [`grasp_learned::ModelInfo`] says), to a part in 10⁹.
+    #[must_use]
+    pub fn is_for(&self, gripper: &str, pixel_m: f64, height_scale_m: f32) -> bool {
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * a.abs().max(b.abs());
+        self.gripper == gripper
+            && close(self.pixel_m, pixel_m)
+            && close(f64::from(self.height_scale_m), f64::from(height_scale_m))
+    }
+
+    /// Appends `other`'s scenes: both must be for the same gripper, pixel and height scale.
+    pub fn merge(&mut self, other: Self) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            self.is_for(&other.gripper, other.pixel_m, other.height_scale_m),
+            "datasets differ: gripper {:?} at {} m a pixel against {:?} at {} m",
+            self.gripper,
+            self.pixel_m,
+            other.gripper,
+            other.pixel_m
+        );
+        self.scenes.extend(other.scenes);
+        Ok(())
+    }
+}
+
 /// One run seen by the survey.
 struct Run {
     tcp: Point3,
@@ -135,15 +161,7 @@ struct Survey<'c> {
 
 impl<'c> Survey<'c> {
     fn new(scene: &Scene<'_>, pixel_m: f64, out: &'c mut Collected) -> Self {
-        out.map = render_height_map(
-            scene.surface.cloud(),
-            &scene.region,
-            &scene.request.approach.direction,
-            pixel_m,
-            grasp_learned::input::BORDER_PX,
-            grasp_learned::input::MAX_PIXELS,
-        )
-        .ok();
+        out.map = grasp_learned::input::render_scene(scene, pixel_m).ok();
         Self {
             bandit: Bandit::new(scene),
             rng: ChaCha8Rng::seed_from_u64(scene.request.seed ^ 0x5EED),

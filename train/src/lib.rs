@@ -1,5 +1,5 @@
 //! Training the learned explorer: the dataset from seeded sim scenes planned by the baseline
-//! (`dataset`), the network's training on patches (`fcn`, `train`), and export to the ONNX
+//! (`dataset`) and from the robot agent's attempts (`experience`), the network's training on patches (`fcn`, `train`), and export to the ONNX
 //! file the server loads (`grasp_learned::net::Fcn::to_onnx`).
 //!
 //! The network is trained here in Rust rather than in a deep-learning framework: it is a few
@@ -9,5 +9,6 @@
 //! `unsafe` call is the matrix product's (a measured hot path).
 
 pub mod dataset;
+pub mod experience;
 pub mod fcn;
 pub mod train;

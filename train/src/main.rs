@@ -7,7 +7,9 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use grasp_bench::planning::load_gripper;
 use grasp_learned::ModelInfo;
+use grasp_learned::net::Fcn;
 use grasp_train::dataset::{self, Dataset, DatasetConfig};
+use grasp_train::experience;
 use grasp_train::train::{TrainConfig, train};
 
 #[derive(Parser)]
@@ -47,11 +49,33 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Train the network on a dataset and write the model.
-    Train {
-        /// The dataset (from `grasp-train dataset`).
+    /// Make a dataset of the robot agent's attempts: each executed grasp on a kept cloud,
+    /// labelled by whether the part was delivered.
+    Experience {
+        /// The agent's experience store (its `[store] path`).
         #[arg(long)]
-        data: PathBuf,
+        store: PathBuf,
+        /// The folder the agent kept its clouds in (its `[store] clouds_dir`).
+        #[arg(long)]
+        clouds: PathBuf,
+        /// The gripper: a built-in name or a gripper TOML file; only attempts made with it
+        /// (by its catalogue name) are read.
+        #[arg(long, default_value = "default")]
+        gripper: String,
+        /// Where to write the dataset (JSON).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Train the network on datasets and write the model.
+    Train {
+        /// Datasets (from `grasp-train dataset` or `experience`), comma-separated; they must
+        /// be for the same gripper.
+        #[arg(long, value_delimiter = ',', required = true)]
+        data: Vec<PathBuf>,
+        /// Fine-tune this model (`GRIPPER.onnx`) instead of training from scratch; a lower
+        /// `--learning-rate` (such as 5e-4) keeps what it learned.
+        #[arg(long)]
+        init: Option<PathBuf>,
         /// Where to write the model; name it `GRIPPER.onnx` for `--models-dir`.
         #[arg(long)]
         out: PathBuf,
@@ -95,8 +119,15 @@ fn main() -> anyhow::Result<()> {
             anyhow::ensure!(max_runs > 0, "--max-runs must be at least 1");
             make_dataset(&gripper, &config, &out)
         }
+        Command::Experience {
+            store,
+            clouds,
+            gripper,
+            out,
+        } => make_experience(&store, &clouds, &gripper, &out),
         Command::Train {
             data,
+            init,
             out,
             epochs,
             batch,
@@ -110,7 +141,7 @@ fn main() -> anyhow::Result<()> {
                 seed,
                 ..TrainConfig::default()
             };
-            train_model(&data, &config, &out)
+            train_model(&data, init.as_deref(), &config, &out)
         }
     }
 }
@@ -143,15 +174,97 @@ fn make_dataset(gripper: &str, config: &DatasetConfig, out: &Path) -> anyhow::Re
     Ok(())
 }
 
+/// `grasp-train experience`.
+fn make_experience(store: &Path, clouds: &Path, gripper: &str, out: &Path) -> anyhow::Result<()> {
+    let loaded = load_gripper(gripper)?;
+    // A gripper file stands for the catalogue entry of its name.
+    let path = Path::new(gripper);
+    let name = path
+        .file_stem()
+        .filter(|_| {
+            path.extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("toml"))
+        })
+        .map_or(gripper.to_owned(), |s| s.to_string_lossy().into_owned());
+    let (data, report) = experience::from_store(store, clouds, &loaded, &name)?;
+    eprintln!(
+        "experience: {} attempts: {} used ({} delivered) in {} scenes; left out: {} faults, {} unfinished, {} without a grasp, {} other gripper, {} without a kept cloud, {} outside the region",
+        report.attempts,
+        report.used,
+        report.delivered,
+        report.scenes,
+        report.faults,
+        report.unfinished,
+        report.no_grasp,
+        report.other_gripper,
+        report.no_cloud,
+        report.outside_map
+    );
+    anyhow::ensure!(
+        report.used > 0,
+        "no attempt of {} could be used",
+        store.display()
+    );
+    std::fs::write(out, serde_json::to_string(&data)?)
+        .with_context(|| format!("writing {}", out.display()))?;
+    eprintln!("experience: written to {}", out.display());
+    Ok(())
+}
+
+/// Reads and merges the datasets.
+fn read_datasets(paths: &[PathBuf]) -> anyhow::Result<Dataset> {
+    let mut merged: Option<Dataset> = None;
+    for path in paths {
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        let data: Dataset = serde_json::from_str(&text)
+            .with_context(|| format!("{} is not a grasp-train dataset", path.display()))?;
+        match &mut merged {
+            None => merged = Some(data),
+            Some(m) => m.merge(data).with_context(|| path.display().to_string())?,
+        }
+    }
+    merged.context("no dataset given")
+}
+
+/// The network and metadata of the model to fine-tune, checked against the dataset.
+fn read_init(path: &Path, dataset: &Dataset) -> anyhow::Result<(Fcn, ModelInfo)> {
+    let len = std::fs::metadata(path)
+        .with_context(|| format!("reading {}", path.display()))?
+        .len();
+    anyhow::ensure!(
+        len <= grasp_learned::model::MAX_MODEL_BYTES,
+        "{} is larger than a model may be",
+        path.display()
+    );
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let info = ModelInfo::from_onnx(&bytes).with_context(|| path.display().to_string())?;
+    let net = Fcn::from_onnx(&bytes).with_context(|| path.display().to_string())?;
+    anyhow::ensure!(
+        dataset.is_for(&info.gripper, info.pixel_m, info.height_scale_m),
+        "{} is a model for gripper {:?} at {} m a pixel; the data is for {:?} at {} m",
+        path.display(),
+        info.gripper,
+        info.pixel_m,
+        dataset.gripper,
+        dataset.pixel_m
+    );
+    Ok((net, info))
+}
+
 /// `grasp-train train`.
-fn train_model(data: &Path, config: &TrainConfig, out: &Path) -> anyhow::Result<()> {
-    let text =
-        std::fs::read_to_string(data).with_context(|| format!("reading {}", data.display()))?;
-    let dataset: Dataset = serde_json::from_str(&text)
-        .with_context(|| format!("{} is not a grasp-train dataset", data.display()))?;
+fn train_model(
+    data: &[PathBuf],
+    init: Option<&Path>,
+    config: &TrainConfig,
+    out: &Path,
+) -> anyhow::Result<()> {
+    let dataset = read_datasets(data)?;
+    let init = init.map(|p| read_init(p, &dataset)).transpose()?;
+    let (start, before) = init.map_or((None, None), |(net, info)| (Some(net), Some(info)));
     let epochs = config.epochs;
     let t = std::time::Instant::now();
-    let (net, reports) = train(&dataset, None, config, &mut |r| {
+    let (net, reports) = train(&dataset, start, config, &mut |r| {
         eprintln!(
             "train: epoch {}/{epochs}: loss {:.4}, validation loss {:.4}, AUC {:.3}, {:.0} s",
             r.epoch,
@@ -184,9 +297,18 @@ fn train_model(data: &Path, config: &TrainConfig, out: &Path) -> anyhow::Result<
         pixel_m: dataset.pixel_m,
         height_scale_m: dataset.height_scale_m,
         trained_on: format!(
-            "{} sim scenes, {starts} ISF starts, {epochs} epochs, seed {}",
+            "{} scenes ({} from experience), {starts} starts, {epochs} epochs, seed {}{}",
             dataset.scenes.len(),
-            config.seed
+            dataset
+                .scenes
+                .iter()
+                .filter(|s| s.preset == experience::EXPERIENCE_PRESET)
+                .count(),
+            config.seed,
+            before.map_or(String::new(), |b| format!(
+                "; fine-tuned from: {}",
+                b.trained_on
+            ))
         ),
     };
     let bytes = net.to_onnx(&info);
