@@ -339,7 +339,7 @@ pub struct Agent {
     client: GraspClient,
     store: Store,
     /// Where each planned cloud is kept, when the cell description asks for it.
-    clouds: Option<CloudArchive>,
+    clouds: Option<Arc<CloudArchive>>,
     stop: Arc<AtomicBool>,
     status: Arc<AgentStatus>,
     /// The capture the pick under way started from (reset by each delivery).
@@ -358,7 +358,7 @@ impl Agent {
     ) -> Result<Self, AgentError> {
         let store = Store::open(&cell.store.path)?;
         let clouds = match &cell.store.clouds_dir {
-            Some(dir) => Some(CloudArchive::open(dir, cell.store.keep_clouds)?),
+            Some(dir) => Some(Arc::new(CloudArchive::open(dir, cell.store.keep_clouds)?)),
             None => None,
         };
         let timeout = Duration::from_secs_f64(cell.robot.command_timeout_s);
@@ -452,9 +452,15 @@ impl Agent {
             if bin_is_empty(&self.cell, &cloud) {
                 break StopReason::BinEmpty;
             }
-            // Kept for training; a cloud that cannot be kept costs a sample, not the pick.
-            if let Some(Err(e)) = self.clouds.as_ref().map(|a| a.keep(&cloud)) {
-                tracing::warn!(error = %e, "the cloud was not kept");
+            // Kept for training, off the runtime's threads (a file write and a folder
+            // listing); a cloud that cannot be kept costs a sample, not the pick.
+            if let Some(archive) = &self.clouds {
+                let (archive, kept) = (archive.clone(), cloud.clone());
+                match tokio::task::spawn_blocking(move || archive.keep(&kept)).await {
+                    Ok(Ok(_)) => {}
+                    Ok(Err(e)) => tracing::warn!(error = %e, "the cloud was not kept"),
+                    Err(e) => tracing::warn!(error = %e, "keeping the cloud failed"),
+                }
             }
             // Plan.
             tally.plans += 1;
