@@ -44,7 +44,8 @@ pub struct ExperienceReport {
     pub no_grasp: usize,
     /// Left out: planned for another gripper.
     pub other_gripper: usize,
-    /// Left out: the cloud was not kept (or no longer is).
+    /// Left out: the cloud was not kept, is no longer there, or does not read back as a
+    /// cloud the planner accepts.
     pub no_cloud: usize,
     /// Left out: the grasp's TCP is outside the rendered region.
     pub outside_map: usize,
@@ -94,9 +95,16 @@ pub fn from_store(
             report.no_cloud += list.len();
             continue;
         };
-        let Some(map) = render(&cloud, gripper, list[0], pixel_m)? else {
-            report.outside_map += list.len();
-            continue;
+        let map = match render(&cloud, gripper, list[0], pixel_m) {
+            Ok(Some(map)) => map,
+            Ok(None) => {
+                report.outside_map += list.len();
+                continue;
+            }
+            Err(_) => {
+                report.no_cloud += list.len();
+                continue;
+            }
         };
         let mut starts = Vec::new();
         for a in &list {

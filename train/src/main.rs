@@ -188,7 +188,7 @@ fn make_experience(store: &Path, clouds: &Path, gripper: &str, out: &Path) -> an
         .map_or(gripper.to_owned(), |s| s.to_string_lossy().into_owned());
     let (data, report) = experience::from_store(store, clouds, &loaded, &name)?;
     eprintln!(
-        "experience: {} attempts: {} used ({} delivered) in {} scenes; left out: {} faults, {} unfinished, {} without a grasp, {} other gripper, {} without a kept cloud, {} outside the region",
+        "experience: {} attempts: {} used ({} delivered) in {} scenes; left out: {} faults, {} unfinished, {} without a grasp, {} other gripper, {} without a usable kept cloud, {} outside the region",
         report.attempts,
         report.used,
         report.delivered,
