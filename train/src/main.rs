@@ -325,3 +325,45 @@ fn train_model(
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dataset(gripper: &str, pixel_m: f64) -> Dataset {
+        Dataset {
+            gripper: gripper.into(),
+            pixel_m,
+            height_scale_m: dataset::HEIGHT_SCALE_M,
+            scenes: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn a_model_to_fine_tune_must_be_for_the_datas_gripper_and_pixel() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
+        let info = ModelInfo::from_onnx(&std::fs::read(&path).unwrap()).unwrap();
+        let (net, read) = read_init(&path, &dataset("default", info.pixel_m)).unwrap();
+        assert_eq!((net.parameters(), read.gripper.as_str()), (4420, "default"));
+
+        let other = read_init(&path, &dataset("flat", info.pixel_m)).unwrap_err();
+        assert!(other.to_string().contains("\"flat\""), "{other}");
+        let coarser = read_init(&path, &dataset("default", 2.0 * info.pixel_m)).unwrap_err();
+        assert!(coarser.to_string().contains("a pixel"), "{coarser}");
+        assert!(
+            read_init(
+                Path::new("/nonexistent/model.onnx"),
+                &dataset("default", 0.002)
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn datasets_of_different_grippers_do_not_merge() {
+        let mut a = dataset("default", 0.0027);
+        assert!(a.merge(dataset("default", 0.0027)).is_ok());
+        let err = a.merge(dataset("flat", 0.0027)).unwrap_err();
+        assert!(err.to_string().contains("datasets differ"), "{err}");
+    }
+}
