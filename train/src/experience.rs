@@ -123,7 +123,7 @@ pub fn from_store(
                 continue;
             };
             let delivered = a.outcome == Outcome::Success;
-            let jaw: Vector3 = pose.rotation * Vector3::x();
+            let jaw: Vector3 = pose.rotation * gripper.jaw_axis();
             starts.push(StartRecord {
                 u,
                 v,
