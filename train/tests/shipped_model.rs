@@ -1,6 +1,6 @@
 //! The shipped model of the default gripper, on scenes it was not trained on (seeds below the
 //! dataset's, the benchmark's pins): its top proposals become new grasps that lift in physics
-//! far more often than starts at random anchors (measured: 21 of 48 against 12 of 48), which
+//! far more often than starts at random anchors (measured: 39 of 48 against 21 of 48), which
 //! a random or constant model would not do (a constant model's peaks are a raster of the
 //! image, random anchors in effect).
 
@@ -16,9 +16,9 @@ const STARTS: usize = 16;
 /// Held-out heavy scenes (the dataset's seeds start at 1000).
 const SEEDS: [u64; 3] = [3, 5, 7];
 /// The least fraction of the model's starts that must give a new grasp that lifts.
-const MIN_LEARNED_RATE: f64 = 0.35;
+const MIN_LEARNED_RATE: f64 = 0.6;
 /// How much more often than random starts.
-const MIN_MARGIN: f64 = 0.15;
+const MIN_MARGIN: f64 = 0.2;
 
 /// Runs and new grasps of an explorer's own starts.
 #[derive(Debug, Default, Clone)]
