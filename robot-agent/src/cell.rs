@@ -264,13 +264,14 @@ pub struct StoreConfig {
     /// that `grasp-train experience` can learn from the attempts; unset: clouds are not kept.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub clouds_dir: Option<PathBuf>,
-    /// The newest this-many clouds stay in `clouds_dir` (about 0.9 MB each at 36k points).
+    /// The newest this-many clouds stay in `clouds_dir` (24 bytes a point: 5.3 MB for the sim
+    /// cameras' 220k points, 2.6 GB for the default 500).
     #[serde(default = "default_keep_clouds")]
     pub keep_clouds: usize,
 }
 
 fn default_keep_clouds() -> usize {
-    2000
+    500
 }
 
 /// When to stop.

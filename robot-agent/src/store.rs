@@ -359,7 +359,7 @@ impl Attempt {
 
 /// Clouds kept beside the store, one binary PLY per planned cloud named by its
 /// [`cloud_hash`], so that an attempt can be replayed (and a model trained on it). Only the
-/// newest `keep` files stay: a 36k-point cloud is about 0.9 MB.
+/// newest `keep` files stay: a file is 24 bytes a point (5.3 MB for 220k points).
 pub struct CloudArchive {
     dir: PathBuf,
     keep: usize,
