@@ -279,10 +279,17 @@ impl Fcn {
                     if bias_len == 0 || bias_len > 1024 {
                         return Err(bad(format!("{} has no usable bias", node.name)));
                     }
-                    let mut layer =
-                        ConvLayer::zeros(in_channels, bias_len, kernel, dilation, false);
-                    layer.weights = tensor(w, layer.weights.len())?;
-                    layer.bias = tensor(b, bias_len)?;
+                    // The tensors are read, sizes checked, before anything is allocated for
+                    // them: a crafted header cannot ask for more than the file holds.
+                    let layer = ConvLayer {
+                        in_channels,
+                        out_channels: bias_len,
+                        kernel,
+                        dilation,
+                        relu: false,
+                        weights: tensor(w, bias_len * in_channels * kernel * kernel)?,
+                        bias: tensor(b, bias_len)?,
+                    };
                     in_channels = bias_len;
                     layers.push(layer);
                 }
