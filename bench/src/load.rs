@@ -8,7 +8,7 @@
 //!    the share answered OK in time with grasps.
 //! 2. **Clients against few slots**: for each `--clients` count, a fresh server with
 //!    `--slots` slots and `--queued` queue places, and that many clients planning heavy scenes
-//!    for `--seconds`: goodput (plans answered OK per second), how fast a shed call is told
+//!    for `--seconds`, each client on its own connection as each cell is: goodput (plans answered OK per second), how fast a shed call is told
 //!    (`RESOURCE_EXHAUSTED` latency), and the server's peak and after-load resident memory.
 
 use std::sync::Arc;
@@ -374,17 +374,24 @@ async fn many_clients(
     clients: usize,
     args: &Args,
 ) -> anyhow::Result<LoadRow> {
-    let client = connect(urls, Duration::from_mins(1)).await?;
-    client.plan(requests[0].clone()).await?;
+    // One connection per client, as each cell has its own: clients sharing one HTTP/2
+    // connection would queue every shed answer behind the others' uploads on its socket.
+    let mut connected = Vec::with_capacity(clients);
+    for _ in 0..clients {
+        connected.push(connect(urls, Duration::from_mins(1)).await?);
+    }
+    connected[0].plan(requests[0].clone()).await?;
     let (idle_rss, _) = memory(pid);
     let end = Instant::now() + Duration::from_secs_f64(args.seconds);
     let (first_retry, max_retry) = (
         Duration::from_millis(args.retry_ms),
         Duration::from_millis(args.max_retry_ms.max(args.retry_ms)),
     );
-    let tasks: Vec<_> = (0..clients)
-        .map(|c| {
-            let (client, requests) = (client.clone(), requests.clone());
+    let tasks: Vec<_> = connected
+        .into_iter()
+        .enumerate()
+        .map(|(c, client)| {
+            let requests = requests.clone();
             tokio::spawn(async move {
                 let mut seen = Seen::default();
                 let mut i = c;

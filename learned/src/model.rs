@@ -8,7 +8,9 @@ use grasp_planner::render::HeightMap;
 use prost::Message;
 
 use crate::input::{CHANNELS, input_channels};
+use crate::net::Fcn;
 use crate::onnx;
+use rayon::prelude::*;
 
 /// The graph's input tensor.
 pub const INPUT_NAME: &str = "height_map";
@@ -21,6 +23,11 @@ pub const OUTPUTS: usize = 4;
 pub const FORMAT: &str = "grasp-explorer-1";
 /// The largest model file read, bytes (checked before reading).
 pub const MAX_MODEL_BYTES: u64 = 16 << 20;
+/// Row strips one image's inference is split into, run in parallel, one ort session each.
+/// A fixed number, not the machine's thread count: each strip is extended by half the
+/// network's receptive field on its inner sides, so its kept rows are exactly what the whole
+/// image gives, and the answer does not depend on how many threads run the strips.
+pub const INFERENCE_STRIPS: usize = 2;
 
 const KEY_FORMAT: &str = "grasp.format";
 const KEY_GRIPPER: &str = "grasp.gripper";
@@ -156,11 +163,15 @@ pub struct Maps {
     pub width_fraction: Vec<f32>,
 }
 
-/// A loaded model: its metadata and an ort session over its graph.
+/// A loaded model: its metadata and ort sessions over its graph.
 pub struct Model {
     info: ModelInfo,
-    /// ort's sessions run one call at a time.
-    session: Mutex<ort::session::Session>,
+    /// One per strip ([`INFERENCE_STRIPS`]); ort's sessions run one call at a time.
+    sessions: Vec<Mutex<ort::session::Session>>,
+    /// Half the network's receptive field, pixels, when the graph is a chain of
+    /// convolutions whose field is known ([`Fcn::from_onnx`]); otherwise each image runs
+    /// whole.
+    halo_px: Option<usize>,
     bytes_len: usize,
 }
 
@@ -192,15 +203,28 @@ impl Model {
             return Err(ModelError::TooLarge(bytes.len() as u64));
         }
         let info = ModelInfo::from_onnx(bytes)?;
-        // tract only optimises the graph (its fused, vectorised convolutions) when asked; the
-        // plain typed graph runs several times slower.
-        let session = ort::session::Session::builder(environment()?)?
-            .with_optimization_level(ort::session::builder::GraphOptimizationLevel::Level3)?
-            .with_intra_threads(1)?
-            .commit_from_memory(bytes)?;
+        let halo_px = Fcn::from_onnx(bytes)
+            .ok()
+            .map(|net| net.receptive_field_px() / 2);
+        let sessions = (0..if halo_px.is_some() {
+            INFERENCE_STRIPS
+        } else {
+            1
+        })
+            .map(|_| {
+                // tract only optimises the graph (its fused, vectorised convolutions) when
+                // asked; the plain typed graph runs several times slower.
+                let session = ort::session::Session::builder(environment()?)?
+                    .with_optimization_level(ort::session::builder::GraphOptimizationLevel::Level3)?
+                    .with_intra_threads(1)?
+                    .commit_from_memory(bytes)?;
+                Ok(Mutex::new(session))
+            })
+            .collect::<Result<_, ModelError>>()?;
         Ok(Self {
             info,
-            session: Mutex::new(session),
+            sessions,
+            halo_px,
             bytes_len: bytes.len(),
         })
     }
@@ -224,21 +248,22 @@ impl Model {
         &self.info
     }
 
+    /// The strips `map`'s rows are run in: kept rows `[start, end)`, each strip at least a
+    /// halo high (a smaller image runs whole).
+    fn strips(&self, height_px: usize) -> Vec<(usize, usize)> {
+        let count = self.sessions.len();
+        match self.halo_px {
+            Some(halo) if count > 1 && height_px >= count * halo.max(1) => (0..count)
+                .map(|k| (k * height_px / count, (k + 1) * height_px / count))
+                .collect(),
+            _ => vec![(0, height_px)],
+        }
+    }
+
     /// The start maps of `map` (rendered at [`ModelInfo::pixel_m`]).
     pub fn predict(&self, map: &HeightMap) -> Result<Maps, ModelError> {
         let (w, h) = (map.width_px as usize, map.height_px as usize);
-        let input = input_channels(map, self.info.height_scale_m);
-        let tensor = ort::value::Tensor::from_array(([1usize, CHANNELS, h, w], input))?;
-        let mut session = self
-            .session
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        let outputs = session.run(ort::inputs![tensor])?;
-        let (shape, data) = outputs[0].try_extract_tensor::<f32>()?;
-        let dims: Vec<i64> = shape.iter().copied().collect();
-        if dims != [1, OUTPUTS as i64, h as i64, w as i64] {
-            return Err(ModelError::BadOutput(dims));
-        }
+        let data = self.outputs(&input_channels(map, self.info.height_scale_m), h, w)?;
         let n = w * h;
         let quality = data[..n]
             .iter()
@@ -258,5 +283,108 @@ impl Model {
             angle_rad,
             width_fraction,
         })
+    }
+
+    /// The network's raw outputs on `input` (`[CHANNELS][h][w]`), `[OUTPUTS][h][w]`: its row
+    /// strips ([`INFERENCE_STRIPS`]) run in parallel, each with its halo, and their kept rows
+    /// put together.
+    fn outputs(&self, input: &[f32], h: usize, w: usize) -> Result<Vec<f32>, ModelError> {
+        let strips = self.strips(h);
+        if strips.len() == 1 {
+            return self.run(0, input.to_vec(), h, w);
+        }
+        let halo = self.halo_px.unwrap_or(0);
+        let kept: Vec<Result<Vec<f32>, ModelError>> = strips
+            .par_iter()
+            .enumerate()
+            .map(|(k, &(start, end))| {
+                let (from, to) = (start.saturating_sub(halo), (end + halo).min(h));
+                let rows = to - from;
+                let mut strip = Vec::with_capacity(CHANNELS * rows * w);
+                for c in 0..CHANNELS {
+                    strip.extend_from_slice(&input[(c * h + from) * w..(c * h + to) * w]);
+                }
+                let out = self.run(k, strip, rows, w)?;
+                let mut kept = Vec::with_capacity(OUTPUTS * (end - start) * w);
+                for c in 0..OUTPUTS {
+                    let first = (c * rows + start - from) * w;
+                    kept.extend_from_slice(&out[first..first + (end - start) * w]);
+                }
+                Ok(kept)
+            })
+            .collect();
+        let n = w * h;
+        let mut data = vec![0.0f32; OUTPUTS * n];
+        for (&(start, end), out) in strips.iter().zip(kept) {
+            let out = out?;
+            let len = (end - start) * w;
+            for c in 0..OUTPUTS {
+                data[c * n + start * w..c * n + end * w]
+                    .copy_from_slice(&out[c * len..(c + 1) * len]);
+            }
+        }
+        Ok(data)
+    }
+
+    /// Runs session `k` on `[1, CHANNELS, rows, w]`, giving `[OUTPUTS][rows][w]`.
+    fn run(
+        &self,
+        k: usize,
+        input: Vec<f32>,
+        rows: usize,
+        w: usize,
+    ) -> Result<Vec<f32>, ModelError> {
+        let tensor = ort::value::Tensor::from_array(([1usize, CHANNELS, rows, w], input))?;
+        let mut session = self.sessions[k]
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        let outputs = session.run(ort::inputs![tensor])?;
+        let (shape, data) = outputs[0].try_extract_tensor::<f32>()?;
+        let dims: Vec<i64> = shape.iter().copied().collect();
+        if dims != [1, OUTPUTS as i64, rows as i64, w as i64] {
+            return Err(ModelError::BadOutput(dims));
+        }
+        Ok(data.to_vec())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, reason = "test set-up")]
+
+    use super::*;
+
+    /// The strips, each with its halo, give exactly the whole image's outputs.
+    #[test]
+    fn strips_with_their_halo_give_the_whole_image_outputs() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
+        let model = Model::load(&path).unwrap();
+        let halo = model.halo_px.unwrap();
+        assert_eq!(halo, Fcn::RECEPTIVE_FIELD_PX / 2);
+        let (h, w) = (97usize, 61usize);
+        assert_eq!(model.strips(h).len(), INFERENCE_STRIPS);
+        let mut state = 7u64;
+        let input: Vec<f32> = (0..CHANNELS * h * w)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6_364_136_223_846_793_005)
+                    .wrapping_add(1_442_695_040_888_963_407);
+                ((state >> 40) as f32 / (1u64 << 24) as f32) - 0.5
+            })
+            .collect();
+        let whole = model.run(0, input.clone(), h, w).unwrap();
+        let split = model.outputs(&input, h, w).unwrap();
+        assert_eq!(whole.len(), OUTPUTS * h * w);
+        let worst = whole
+            .iter()
+            .zip(&split)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(
+            worst <= 1e-5,
+            "strips differ from the whole image by {worst}"
+        );
+        // Too short an image for its strips runs whole.
+        assert_eq!(model.strips(halo), vec![(0, halo)]);
     }
 }

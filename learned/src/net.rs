@@ -71,17 +71,18 @@ impl Fcn {
     /// [`Fcn::HIDDEN`] channels with rectifiers, then a 1 × 1 layer to the [`OUTPUTS`] maps.
     #[must_use]
     pub fn standard() -> Self {
+        Self::standard_with(Self::HIDDEN)
+    }
+
+    /// The standard architecture with `hidden` channels in its 3 × 3 layers (inference time
+    /// grows with its square).
+    #[must_use]
+    pub fn standard_with(hidden: usize) -> Self {
         let mut layers = Vec::new();
         let mut in_channels = CHANNELS;
         for &dilation in &Self::DILATIONS {
-            layers.push(ConvLayer::zeros(
-                in_channels,
-                Self::HIDDEN,
-                3,
-                dilation,
-                true,
-            ));
-            in_channels = Self::HIDDEN;
+            layers.push(ConvLayer::zeros(in_channels, hidden, 3, dilation, true));
+            in_channels = hidden;
         }
         layers.push(ConvLayer::zeros(in_channels, OUTPUTS, 1, 1, false));
         Self { layers }

@@ -21,6 +21,12 @@ impl std::fmt::Debug for PointIndex {
     }
 }
 
+/// Clouds of at least this many points are indexed on the rayon pool's threads (kiddo's
+/// recursive parallel construction, which builds the same tree as its serial one: see the
+/// test). Below it a build takes about a millisecond; kiddo's own default threshold (262,144)
+/// would leave a 220k-point bin cloud to one core.
+pub const PARALLEL_BUILD_POINTS: usize = 32_768;
+
 impl PointIndex {
     /// Builds the tree. An empty slice gives an index whose queries find nothing.
     #[must_use]
@@ -29,7 +35,10 @@ impl PointIndex {
         let tree = if entries.is_empty() {
             None
         } else {
-            ImmutableKdTree::new_from_slice(&entries).ok()
+            ImmutableKdTree::builder()
+                .with_parallel_construction_threshold(PARALLEL_BUILD_POINTS)
+                .build_from_slice(&entries)
+                .ok()
         };
         Self {
             tree,
@@ -161,6 +170,34 @@ mod tests {
         let q = Point3::new(0.1005, 0.0502, 0.01);
         let (_, d2) = index.nearest(&q).unwrap();
         assert!((d2 - brute_nearest(&points, &q)).abs() < 1e-9);
+    }
+
+    /// The parallel build gives the tree the serial build gives, item for item, whatever
+    /// the pool's thread count: the same request gets the same answer on any machine.
+    #[test]
+    fn the_parallel_build_is_the_serial_tree() {
+        let points: Vec<[f32; 3]> = (0..3 * PARALLEL_BUILD_POINTS as u32)
+            .map(|i| {
+                let t = i as f32 * 0.618_034;
+                [t.fract(), (t * 0.37).fract(), (i % 9) as f32 * 1e-3]
+            })
+            .collect();
+        let serial: ImmutableKdTree<f32, 3> = ImmutableKdTree::builder()
+            .with_serial_construction()
+            .build_from_slice(&points)
+            .unwrap();
+        let want: Vec<(u32, [f32; 3])> = serial.iter().collect();
+        assert_eq!(want.len(), points.len());
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let cloud: Vec<Point3<f32>> = points.iter().map(|p| Point3::from(*p)).collect();
+            let index = pool.install(|| PointIndex::build(&cloud));
+            let got: Vec<(u32, [f32; 3])> = index.tree.as_ref().unwrap().iter().collect();
+            assert!(got == want, "{threads} threads built another tree");
+        }
     }
 
     #[test]

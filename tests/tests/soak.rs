@@ -1,6 +1,7 @@
 //! Soak: many clients send a mix of valid, invalid, oversize and cancelled planning calls to
 //! the real server for a while; health stays fast, memory stays under the bound the
-//! configuration sets, and every valid plan is answered (a plan, or a clean shed).
+//! configuration sets, every valid plan is answered (a plan, or a clean shed), and memory
+//! returns to near idle once the load has ended.
 //!
 //! Runs for `GRASP_SOAK_S` seconds (default 8, the bounded form the test suite runs); e.g.
 //! `GRASP_SOAK_S=600 cargo test --release -p grasp-e2e --test soak` for ten minutes.
@@ -22,6 +23,8 @@ const MAX_INFLIGHT_BYTES: usize = 16 * MIB;
 const CLIENTS: usize = 16;
 /// Health p99 the server must keep under load.
 const HEALTH_P99: Duration = Duration::from_millis(50);
+/// Resident memory must come back within this of the idle figure once the load has ended.
+const RETURNED_WITHIN: usize = 32 * MIB;
 
 /// What one client does on its `i`-th call.
 #[derive(Debug, Clone, Copy)]
@@ -49,11 +52,42 @@ struct Tally {
     cancelled: AtomicUsize,
 }
 
+/// Resident memory comes back once the load has ended: the server hands its free pages back
+/// after it has stayed idle a while (glibc kept them, at the load's peak, before it did).
+async fn memory_returns_after_the_load(pid: u32, idle_rss: usize, peak_rss: usize) {
+    let returned = idle_rss + RETURNED_WITHIN;
+    let mut after_rss = rss_bytes(pid);
+    let give_up = Instant::now() + Duration::from_secs(5);
+    while after_rss > returned && Instant::now() < give_up {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        after_rss = rss_bytes(pid);
+    }
+    eprintln!(
+        "RSS after the load {} MiB (idle {} MiB, peak {} MiB)",
+        after_rss / MIB,
+        idle_rss / MIB,
+        peak_rss / MIB
+    );
+    assert!(
+        after_rss <= returned,
+        "RSS {} MiB after the load, more than {} MiB over idle ({} MiB; peak {} MiB)",
+        after_rss / MIB,
+        RETURNED_WITHIN / MIB,
+        idle_rss / MIB,
+        peak_rss / MIB
+    );
+}
+
 fn rss_bytes(pid: u32) -> usize {
+    status_bytes(pid, "VmRSS:")
+}
+
+/// A process's `/proc` status figure `key` (`VmRSS:` resident now, `VmHWM:` its peak), bytes.
+fn status_bytes(pid: u32, key: &str) -> usize {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
     status
         .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .find_map(|l| l.strip_prefix(key))
         .and_then(|v| v.split_whitespace().next()?.parse::<usize>().ok())
         .map_or(0, |kib| kib * 1024)
 }
@@ -243,6 +277,7 @@ async fn mixed_load_keeps_the_server_responsive_and_bounded() {
         peak_rss / MIB,
         bound / MIB
     );
+    memory_returns_after_the_load(server.pid(), idle_rss, peak_rss).await;
     // Every slot is free again, and the server still plans.
     let reply = server
         .client()
@@ -251,4 +286,44 @@ async fn mixed_load_keeps_the_server_responsive_and_bounded() {
         .await
         .expect("a plan after the soak");
     assert!(reply.stats.is_some());
+}
+
+/// Large clouds planned by many clients at once grow the server's resident memory by the
+/// requests it holds; once they are answered and the server has stayed idle a moment, that
+/// memory is back within [`RETURNED_WITHIN`] of where it started (before the server returned
+/// it: 112–124 MB against 39 MB idle after `grasp-bench load`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn memory_returns_to_idle_after_large_plans() {
+    const CALLS: usize = 12;
+    let server = Server::start(&["--max-concurrent-plans", "2", "--max-queued-plans", "16"]);
+    let mut cloud = grasp_planner::synthetic::plane(0.3, 0.0, 0.001);
+    cloud.extend(&pin_cloud());
+    let request = Arc::new(plan_request(&cloud, 1, 4, 0));
+    let client = server.client().await;
+    client.plan((*request).clone()).await.expect("a first plan");
+    // Idle with the threads and caches of a plan already made: what the load adds is the
+    // requests it holds.
+    tokio::time::sleep(Duration::from_secs(1)).await;
+    let idle_rss = rss_bytes(server.pid());
+    let calls: Vec<_> = (0..CALLS)
+        .map(|_| {
+            let (client, request) = (client.clone(), request.clone());
+            tokio::spawn(async move { client.plan((*request).clone()).await })
+        })
+        .collect();
+    let mut planned = 0;
+    for call in calls {
+        planned += usize::from(call.await.expect("call task").is_ok());
+    }
+    let peak_rss = status_bytes(server.pid(), "VmHWM:");
+    assert_eq!(
+        planned, CALLS,
+        "every call is planned (the queue holds them)"
+    );
+    assert!(
+        peak_rss > idle_rss + 2 * RETURNED_WITHIN,
+        "the load grew memory by only {} MiB: too little to tell whether it is returned",
+        (peak_rss - idle_rss) / MIB
+    );
+    memory_returns_after_the_load(server.pid(), idle_rss, peak_rss).await;
 }

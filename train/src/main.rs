@@ -91,6 +91,9 @@ enum Command {
         /// Seed of initialisation, shuffling and augmentation.
         #[arg(long, default_value_t = TrainConfig::default().seed)]
         seed: u64,
+        /// Channels of the network's hidden layers, when training from scratch.
+        #[arg(long, default_value_t = TrainConfig::default().hidden)]
+        hidden: usize,
     },
 }
 
@@ -133,12 +136,18 @@ fn main() -> anyhow::Result<()> {
             batch,
             learning_rate,
             seed,
+            hidden,
         } => {
+            anyhow::ensure!(
+                (1..=256).contains(&hidden),
+                "--hidden must be 1 to 256 channels"
+            );
             let config = TrainConfig {
                 epochs,
                 batch,
                 learning_rate,
                 seed,
+                hidden,
                 ..TrainConfig::default()
             };
             train_model(&data, init.as_deref(), &config, &out)

@@ -24,6 +24,9 @@ pub struct TrainConfig {
     pub learning_rate: f32,
     /// Seed of initialisation, shuffling and augmentation.
     pub seed: u64,
+    /// Channels of the hidden layers of a network trained from scratch (a fine-tuned one
+    /// keeps its own).
+    pub hidden: usize,
     /// Every this-many-th scene is held out for validation (0 = none).
     pub validate_every: usize,
     /// Gaussian noise added to normalised heights.
@@ -39,6 +42,7 @@ impl Default for TrainConfig {
             batch: 64,
             learning_rate: 2e-3,
             seed: 1,
+            hidden: Fcn::HIDDEN,
             validate_every: 8,
             height_noise: 0.02,
             dropout: 0.05,
@@ -169,10 +173,10 @@ fn gaussian(rng: &mut ChaCha8Rng) -> f32 {
     ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
 }
 
-/// He-initialised standard network.
-fn initial(seed: u64) -> Fcn {
+/// He-initialised standard network of `hidden` channels.
+fn initial(seed: u64, hidden: usize) -> Fcn {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut net = Fcn::standard();
+    let mut net = Fcn::standard_with(hidden);
     for layer in &mut net.layers {
         let fan_in = (layer.in_channels * layer.kernel * layer.kernel) as f32;
         let std = (2.0 / fan_in).sqrt();
@@ -232,7 +236,7 @@ pub fn train(
         config.batch > 0 && config.epochs > 0,
         "batch and epochs must be positive"
     );
-    let mut net = start.unwrap_or_else(|| initial(config.seed));
+    let mut net = start.unwrap_or_else(|| initial(config.seed, config.hidden));
     let size = net.receptive_field_px();
     let (mut train_set, mut validation) = (Vec::new(), Vec::new());
     for (s, scene) in data.scenes.iter().enumerate() {
