@@ -53,9 +53,10 @@ pub struct Args {
     /// Length of each phase-2 run, seconds.
     #[arg(long, default_value_t = 20.0)]
     seconds: f64,
-    /// How long a shed client first waits before it tries again, milliseconds; the wait
-    /// doubles with each shed in a row, up to `--max-retry-ms` (as a well-behaved cell
-    /// controller backs off), and starts over after a plan.
+    /// How long a shed client first waits before it tries again, milliseconds, when the
+    /// server gives no turn (`grpc-retry-pushback-ms`, which a client honours when given);
+    /// the wait doubles with each shed in a row, up to `--max-retry-ms` (as a well-behaved
+    /// cell controller backs off), and starts over after a plan.
     #[arg(long, default_value_t = 20)]
     retry_ms: u64,
     /// Longest wait after a shed, milliseconds.
@@ -405,11 +406,13 @@ async fn many_clients(
                             seen.ok += 1;
                             retry = first_retry;
                         }
-                        Err(ClientError::Status(s))
-                            if s.code() == grasp_client::Code::ResourceExhausted =>
+                        Err(e @ ClientError::Status(_))
+                            if matches!(&e, ClientError::Status(s) if s.code() == grasp_client::Code::ResourceExhausted) =>
                         {
                             seen.shed_ms.push(ms(t.elapsed()));
-                            tokio::time::sleep(retry).await;
+                            // The server's turn when it gives one, else backing off.
+                            let wait = e.retry_after().unwrap_or(retry);
+                            tokio::time::sleep(wait).await;
                             retry = (retry * 2).min(max_retry);
                         }
                         Err(_) => seen.errors += 1,

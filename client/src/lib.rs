@@ -79,6 +79,25 @@ pub enum ClientError {
     },
 }
 
+impl ClientError {
+    /// When a shed call's server would have a place for it (its `grpc-retry-pushback-ms`):
+    /// a controller that waits this long before calling again comes back on its turn.
+    #[must_use]
+    pub fn retry_after(&self) -> Option<std::time::Duration> {
+        let Self::Status(status) = self else {
+            return None;
+        };
+        status
+            .metadata()
+            .get(grasp_proto::RETRY_PUSHBACK_KEY)?
+            .to_str()
+            .ok()?
+            .parse()
+            .ok()
+            .map(std::time::Duration::from_millis)
+    }
+}
+
 impl From<tonic::Status> for ClientError {
     /// tonic reports its own deadline enforcement as `CANCELLED: Timeout expired`; a caller
     /// (and a person reading `graspctl`'s error) needs to see that the deadline passed.
@@ -347,7 +366,16 @@ impl GraspClient {
             &self.pool,
             self.deadline_from_now(),
             self.max_tries,
-            |channel, left| send(channel, timed(message.clone(), left)),
+            |channel, left| {
+                // The copy is made before the clock is read for the timeout sent, so that the
+                // server's deadline is not later than this caller's.
+                let started = Instant::now();
+                let message = message.clone();
+                send(
+                    channel,
+                    timed(message, left.saturating_sub(started.elapsed())),
+                )
+            },
         )
         .await?;
         Ok(reply.into_inner())

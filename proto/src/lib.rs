@@ -30,4 +30,8 @@ pub const H2_STREAM_WINDOW_BYTES: u32 = 8 * 1024 * 1024;
 /// HTTP/2 connection flow-control window both ends use, bytes (several concurrent calls).
 pub const H2_CONNECTION_WINDOW_BYTES: u32 = 32 * 1024 * 1024;
 
+/// The metadata key of a shed call's retry pushback (gRPC's own, in milliseconds): when the
+/// server would have a place for the call.
+pub const RETRY_PUSHBACK_KEY: &str = "grpc-retry-pushback-ms";
+
 pub use convert::ConversionError;

@@ -197,6 +197,8 @@ struct Plan {
     failure: String,
     /// The service did not answer (unreachable, shedding, past the deadline).
     service_failed: bool,
+    /// When a shedding server said to come back (its retry pushback).
+    retry_after: Option<Duration>,
     /// A streamed plan with a lead: the rest of the stream, read in the background while the
     /// arm moves (aborted, which cancels the call, when the plan is dropped).
     /// Its result: the ranked grasps, or, when the stream ended early (a deadline, a replica
@@ -227,12 +229,17 @@ impl Plan {
             lead: None,
             tried: Vec::new(),
             service_failed: false,
+            retry_after: None,
             rest: None,
         }
     }
 
-    /// A plan the service did not give.
-    fn failed(record: NewAttempt, why: &dyn std::fmt::Display) -> Self {
+    /// A plan the service did not give; `retry_after` when it said when to come back.
+    fn failed(
+        record: NewAttempt,
+        why: &dyn std::fmt::Display,
+        retry_after: Option<Duration>,
+    ) -> Self {
         Self {
             record,
             queue: VecDeque::new(),
@@ -240,6 +247,7 @@ impl Plan {
             tried: Vec::new(),
             failure: format!("planning failed: {why}"),
             service_failed: true,
+            retry_after,
             rest: None,
         }
     }
@@ -514,8 +522,11 @@ impl Agent {
             self.status.attempt("failed");
             let stop = tally.failed(false, limits.max_failures_in_a_row);
             if plan.service_failed && stop.is_none() {
-                // The client has tried every endpoint: give the service time to come back.
-                let backoff = PLAN_BACKOFF * 2u32.pow(tally.in_a_row.min(4) - 1);
+                // The client has tried every endpoint: give the service time to come back,
+                // as long as a shedding server said, or backing off.
+                let backoff = plan
+                    .retry_after
+                    .unwrap_or(PLAN_BACKOFF * 2u32.pow(tally.in_a_row.min(4) - 1));
                 tokio::time::sleep(backoff).await;
             }
             return Ok(stop);
@@ -969,7 +980,7 @@ async fn plan(cell: &CellConfig, client: &GraspClient, cloud: &PointCloud, seed:
     let planned = client.plan(request).await;
     let mut plan = match planned {
         Ok(reply) => Plan::of(cell, record, &reply.grasps),
-        Err(e) => Plan::failed(record, &e),
+        Err(e) => Plan::failed(record, &e, e.retry_after()),
     };
     plan.record.plan_s = start.elapsed().as_secs_f64();
     plan
@@ -993,7 +1004,7 @@ async fn plan_streamed(
     let mut stream = match client.stream(request).await {
         Ok(stream) => stream,
         Err(e) => {
-            let mut plan = Plan::failed(record, &e);
+            let mut plan = Plan::failed(record, &e, e.retry_after());
             plan.record.plan_s = start.elapsed().as_secs_f64();
             return plan;
         }
@@ -1017,7 +1028,9 @@ async fn plan_streamed(
             })) => break Plan::of(cell, record, &reply.grasps),
             Ok(Some(v1::StreamGraspsResponse { event: None })) => {}
             Ok(None) => break Plan::of(cell, record, &best_first(sent)),
-            Err(status) if sent.is_empty() => break Plan::failed(record, &status.message()),
+            Err(status) if sent.is_empty() => {
+                break Plan::failed(record, &status.message(), None);
+            }
             Err(status) => {
                 tracing::warn!(code = ?status.code(), grasps = sent.len(), "the plan's stream ended early; going on with the grasps it sent");
                 break Plan::of(cell, record, &best_first(sent));

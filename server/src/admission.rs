@@ -3,6 +3,12 @@
 //! request bodies is bounded by configuration (plan places × message size, and
 //! `--max-inflight-bytes` in all), not by how many clients upload at once.
 //!
+//! A shed call is told when to come back (`grpc-retry-pushback-ms`, gRPC's retry pushback):
+//! [`Turns`] hands each shed call the next free turn of a virtual queue, one a place frees
+//! (the mean plan time over the slots) after the last one handed out, so that clients that
+//! honour it come back spread out instead of all at once, and the server is not kept busy
+//! refusing (and reading) uploads that cannot be served yet.
+//!
 //! An admitted call carries its [`Admitted`] ticket in the request's extensions; the handler
 //! keeps it until the plan ends, so the call's place and the bytes its body brought in are
 //! held for as long as the decoded request lives.
@@ -11,6 +17,7 @@ use std::pin::Pin;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex, PoisonError};
 use std::task::{Context, Poll};
+use std::time::{Duration, Instant};
 
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 
@@ -58,6 +65,58 @@ impl Drop for Ticket {
             .as_ref()
             .map_or(0, OwnedSemaphorePermit::num_permits);
         self.metrics.request_bytes_in_flight.dec_by(held as i64);
+    }
+}
+
+/// The virtual queue behind a full server: each shed call's turn, a place's worth of time
+/// after the turn handed out before it.
+#[derive(Debug)]
+pub struct Turns {
+    slots: u32,
+    state: Mutex<TurnState>,
+}
+
+#[derive(Debug)]
+struct TurnState {
+    /// The last turn handed out.
+    last: Instant,
+    /// Running mean of how long a plan holds its slot, seconds.
+    mean_plan_s: f64,
+}
+
+impl Turns {
+    /// The mean plan time assumed before any plan has ended, seconds.
+    pub const FIRST_MEAN_PLAN_S: f64 = 0.2;
+    /// Weight of each ended plan in the running mean.
+    pub const MEAN_WEIGHT: f64 = 0.2;
+    /// The farthest turn handed out: a client is never told to wait longer than this.
+    pub const MAX_WAIT: Duration = Duration::from_secs(10);
+
+    /// Turns for a server of `slots` plan slots.
+    #[must_use]
+    pub fn new(slots: usize) -> Self {
+        Self {
+            slots: u32::try_from(slots.max(1)).unwrap_or(u32::MAX),
+            state: Mutex::new(TurnState {
+                last: Instant::now(),
+                mean_plan_s: Self::FIRST_MEAN_PLAN_S,
+            }),
+        }
+    }
+
+    /// A plan held its slot for `took`.
+    pub fn plan_ended(&self, took: Duration) {
+        let mut s = self.state.lock().unwrap_or_else(PoisonError::into_inner);
+        s.mean_plan_s += Self::MEAN_WEIGHT * (took.as_secs_f64() - s.mean_plan_s);
+    }
+
+    /// Hands out the next turn after `now`: how long the shed call should wait.
+    pub fn next(&self, now: Instant) -> Duration {
+        let mut s = self.state.lock().unwrap_or_else(PoisonError::into_inner);
+        let every = Duration::from_secs_f64(s.mean_plan_s.max(0.0)) / self.slots;
+        let turn = (s.last.max(now) + every).min(now + Self::MAX_WAIT);
+        s.last = turn;
+        turn - now
     }
 }
 
@@ -150,6 +209,7 @@ impl Shared {
             return Err(ServiceError::Overloaded {
                 slots: self.slots,
                 queued: self.queued,
+                retry_after: self.turns.next(Instant::now()),
             });
         };
         Ok(Admitted(Arc::new(Ticket {
@@ -206,5 +266,30 @@ impl http_body::Body for MeteredBody {
 
     fn size_hint(&self) -> http_body::SizeHint {
         self.inner.size_hint()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn turns_are_a_place_apart_capped_and_follow_the_plan_time() {
+        let turns = Turns::new(2);
+        let now = Instant::now();
+        let every = Duration::from_secs_f64(Turns::FIRST_MEAN_PLAN_S) / 2;
+        assert_eq!(turns.next(now), every);
+        assert_eq!(turns.next(now), 2 * every);
+        // Far ahead of the queue, a turn starts from now again.
+        let later = now + Duration::from_mins(1);
+        assert_eq!(turns.next(later), every);
+        // Long plans move the turns apart, up to the cap.
+        for _ in 0..100 {
+            turns.plan_ended(Duration::from_secs(30));
+        }
+        let wait = turns.next(later);
+        assert!(wait > 10 * every, "{wait:?}");
+        assert!(turns.next(later) <= Turns::MAX_WAIT);
+        assert_eq!(turns.next(later), Turns::MAX_WAIT);
     }
 }

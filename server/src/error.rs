@@ -32,13 +32,16 @@ pub enum ServiceError {
     DeadlinePassed,
     /// Every plan slot and queue place is taken.
     #[error(
-        "server busy: {slots} plans running and {queued} waiting; retry with backoff or use another replica"
+        "server busy: {slots} plans running and {queued} waiting; retry in {} ms (grpc-retry-pushback-ms) or use another replica",
+        retry_after.as_millis()
     )]
     Overloaded {
         /// Plan slots.
         slots: usize,
         /// Queue places.
         queued: usize,
+        /// The call's turn in the virtual queue ([`crate::admission::Turns`]).
+        retry_after: std::time::Duration,
     },
     /// The bodies of the calls being received would take more than `--max-inflight-bytes`.
     #[error(
@@ -84,6 +87,14 @@ impl From<ServiceError> for Status {
             ServiceError::Draining => Code::Unavailable,
             ServiceError::Internal(_) => Code::Internal,
         };
-        Status::new(code, err.to_string())
+        let mut status = Status::new(code, err.to_string());
+        if let ServiceError::Overloaded { retry_after, .. } = &err
+            && let Ok(ms) = retry_after.as_millis().to_string().parse()
+        {
+            status
+                .metadata_mut()
+                .insert(grasp_proto::RETRY_PUSHBACK_KEY, ms);
+        }
+        status
     }
 }

@@ -14,6 +14,7 @@ pub mod config;
 pub mod error;
 pub mod memory;
 pub mod metrics;
+pub mod priority;
 pub mod service;
 
 use std::net::SocketAddr;
@@ -63,6 +64,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.validate()?;
+    priority::init_plan_threads();
     let tls = config.tls()?;
     let catalogue = catalogue::Catalogue::load(config.grippers_dir.as_deref())?;
     let shared = Arc::new(Shared::new(&config, catalogue, open_models(&config)?));

@@ -10,7 +10,7 @@ use grasp_proto::{convert, plan};
 use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tonic::{Request, Response, Status};
 
-use crate::admission::Admitted;
+use crate::admission::{Admitted, Turns};
 use crate::catalogue::{Catalogue, DEFAULT_GRIPPER};
 use crate::config::Config;
 use crate::error::ServiceError;
@@ -43,17 +43,21 @@ pub struct Job {
     _slot: PlanSlot,
 }
 
-/// The permits of a running plan; keeps the in-flight gauge.
+/// The permits of a running plan; keeps the in-flight gauge and tells [`Turns`] how long it
+/// held its slot.
 #[derive(Debug)]
 struct PlanSlot {
     _admitted: Admitted,
     _slot: OwnedSemaphorePermit,
     metrics: Arc<Metrics>,
     idle: Arc<tokio::sync::Notify>,
+    turns: Arc<Turns>,
+    since: Instant,
 }
 
 impl Drop for PlanSlot {
     fn drop(&mut self) {
+        self.turns.plan_ended(self.since.elapsed());
         if self.metrics.plans_in_flight.dec() == 1 {
             self.idle.notify_one();
         }
@@ -111,6 +115,8 @@ pub struct Shared {
     pub max_inflight_bytes: usize,
     /// Notified when the last running plan ends (the memory trimmer waits on it).
     pub idle: Arc<tokio::sync::Notify>,
+    /// The turns shed calls are told to come back at.
+    pub turns: Arc<Turns>,
     pub(crate) slots: usize,
     pub(crate) queued: usize,
 }
@@ -136,6 +142,7 @@ impl Shared {
             request_bytes: Arc::new(Semaphore::new(config.max_inflight_bytes)),
             max_inflight_bytes: config.max_inflight_bytes,
             idle: Arc::new(tokio::sync::Notify::new()),
+            turns: Arc::new(Turns::new(slots)),
             slots,
             queued: config.max_queued_plans,
         }
@@ -255,6 +262,8 @@ impl Shared {
                 _slot: slot,
                 metrics: self.metrics.clone(),
                 idle: self.idle.clone(),
+                turns: self.turns.clone(),
+                since: Instant::now(),
             },
         })
     }
@@ -275,6 +284,7 @@ impl Shared {
             cancel,
             _slot,
         } = job;
+        crate::priority::lower_this_thread();
         let started = Instant::now();
         let decoded = convert::decode_cloud(request.cloud.as_ref(), self.max_points)?;
         drop(request);

@@ -193,3 +193,52 @@ async fn request_bodies_in_flight_are_bounded_by_configuration() {
         "{text}"
     );
 }
+
+/// A shed call is told when to come back (`grpc-retry-pushback-ms`), and calls shed one after
+/// another get successive turns, so that clients that honour it come back spread out rather
+/// than all at once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shed_calls_are_told_successive_turns_to_come_back() {
+    let server = Server::one_slot();
+    let client = server.client().await.with_deadline(Duration::from_secs(30));
+    let busy = {
+        let client = client.clone();
+        tokio::spawn(async move { client.plan(endless_plan()).await })
+    };
+    assert_eq!(
+        wait_gauge(
+            server.admin,
+            "grasp_plans_in_flight",
+            1.0,
+            Duration::from_secs(10)
+        )
+        .await,
+        Some(1.0),
+        "the slot is taken"
+    );
+    let once = grasp_client::GraspClient::connect(&grasp_client::ClientConfig {
+        endpoints: vec![server.endpoint()],
+        max_tries: 1,
+        ..grasp_client::ClientConfig::default()
+    })
+    .await
+    .expect("connecting");
+    let mut waits = Vec::new();
+    for _ in 0..3 {
+        let err = once
+            .plan(plan_request(&pin_cloud(), 1, 5, 0))
+            .await
+            .expect_err("the only slot is taken and there is no queue");
+        let wait = err.retry_after();
+        assert!(
+            err.to_string().contains("grpc-retry-pushback-ms"),
+            "the message names the hint: {err}"
+        );
+        waits.push(wait.unwrap_or_else(|| panic!("no retry pushback on {err}")));
+    }
+    assert!(
+        waits.windows(2).all(|w| w[1] > w[0]) && waits[0] > Duration::ZERO,
+        "successive turns: {waits:?}"
+    );
+    busy.abort();
+}
