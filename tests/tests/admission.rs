@@ -93,11 +93,11 @@ async fn wait_gauge(admin: SocketAddr, name: &str, want: f64, limit: Duration) -
     }
 }
 
-/// Regression: shedding happened after the whole body was buffered and decoded (0.1–1.2 s a
-/// request at 32–64 clients, memory growing with the uploads). A call is now shed on its
-/// headers: one whose body never comes still gets its answer.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_call_is_shed_on_its_headers_before_any_body_arrives() {
+/// A one-slot server without a queue, its slot held by an endless plan (the task).
+async fn one_slot_taken() -> (
+    Server,
+    tokio::task::JoinHandle<Result<grasp_proto::v1::PlanGraspsResponse, grasp_client::ClientError>>,
+) {
     let server = Server::one_slot();
     let client = server.client().await.with_deadline(Duration::from_secs(30));
     let busy = tokio::spawn(async move { client.plan(endless_plan()).await });
@@ -112,6 +112,15 @@ async fn a_call_is_shed_on_its_headers_before_any_body_arrives() {
         Some(1.0),
         "the slot is taken"
     );
+    (server, busy)
+}
+
+/// Regression: shedding happened after the whole body was buffered and decoded (0.1–1.2 s a
+/// request at 32–64 clients, memory growing with the uploads). A call is now shed on its
+/// headers: one whose body never comes still gets its answer.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_call_is_shed_on_its_headers_before_any_body_arrives() {
+    let (server, busy) = one_slot_taken().await;
     let start = Instant::now();
     let call = open_call(server.grpc).await;
     let (code, message) = call.status(Duration::from_secs(5)).await;
@@ -199,23 +208,7 @@ async fn request_bodies_in_flight_are_bounded_by_configuration() {
 /// than all at once.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shed_calls_are_told_successive_turns_to_come_back() {
-    let server = Server::one_slot();
-    let client = server.client().await.with_deadline(Duration::from_secs(30));
-    let busy = {
-        let client = client.clone();
-        tokio::spawn(async move { client.plan(endless_plan()).await })
-    };
-    assert_eq!(
-        wait_gauge(
-            server.admin,
-            "grasp_plans_in_flight",
-            1.0,
-            Duration::from_secs(10)
-        )
-        .await,
-        Some(1.0),
-        "the slot is taken"
-    );
+    let (server, busy) = one_slot_taken().await;
     let once = grasp_client::GraspClient::connect(&grasp_client::ClientConfig {
         endpoints: vec![server.endpoint()],
         max_tries: 1,
