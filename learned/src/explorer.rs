@@ -11,6 +11,7 @@ use grasp_planner::{
 };
 
 use crate::model::{Maps, Model, ModelError};
+use rayon::prelude::*;
 
 /// The [`Proposal::source`] of the learned explorer's starts.
 pub const SOURCE: &str = grasp_planner::plan::LEARNED_EXPLORER;
@@ -26,7 +27,8 @@ pub struct LearnedExplorer {
     next: usize,
     misses_in_row: usize,
     fallback: Option<Bandit>,
-    seen: Vec<bool>,
+    /// Scratch space of [`start_near`], one per start read at once.
+    seen: Vec<Vec<bool>>,
     error: Option<ModelError>,
     inference_s: f64,
 }
@@ -108,20 +110,36 @@ impl Explorer for LearnedExplorer {
         let approach = scene.request.approach.direction;
         let points = scene.surface.cloud().points();
         while out.len() - start_len < count && !self.learned_done() && !scene.out_of_time() {
-            let (k, peak) = (self.next, self.peaks[self.next]);
-            self.next += 1;
-            if over_known_grasp(&points[peak.point].cast::<Real>(), accepted) {
-                continue;
+            // The next peaks not over a known grasp, as many as starts are still wanted: their
+            // starts are read in parallel (each reads the part around its peak), then taken in
+            // peak order, which proposes exactly what reading them one by one would.
+            let want = count - (out.len() - start_len);
+            let mut candidates = Vec::with_capacity(want);
+            while candidates.len() < want && self.next < self.peaks.len() {
+                let k = self.next;
+                self.next += 1;
+                if !over_known_grasp(&points[self.peaks[k].point].cast::<Real>(), accepted) {
+                    candidates.push(k);
+                }
             }
-            if let Some(start) =
-                start_near(scene, peak.point, approach, &mut self.seen, |_| peak.jaw)
-            {
-                out.push(Proposal {
-                    start,
-                    arm: k,
-                    source: SOURCE,
-                });
+            if self.seen.len() < candidates.len() {
+                self.seen.resize_with(candidates.len(), Vec::new);
             }
+            let peaks = &self.peaks;
+            let starts: Vec<_> = candidates
+                .par_iter()
+                .zip(self.seen.par_iter_mut())
+                .map(|(&k, seen)| {
+                    let peak = peaks[k];
+                    start_near(scene, peak.point, approach, seen, |_| peak.jaw)
+                        .map(|start| (k, start))
+                })
+                .collect();
+            out.extend(starts.into_iter().flatten().map(|(k, start)| Proposal {
+                start,
+                arm: k,
+                source: SOURCE,
+            }));
         }
         let left = count - (out.len() - start_len);
         if left > 0 && self.learned_done() {

@@ -14,6 +14,6 @@ pub mod net;
 pub mod onnx;
 pub mod registry;
 
-pub use explorer::{LearnedExplorer, plan_learned};
+pub use explorer::{LearnedExplorer, LearnedPlan, plan_learned};
 pub use model::{Maps, Model, ModelError, ModelInfo};
 pub use registry::ModelRegistry;

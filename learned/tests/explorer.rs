@@ -29,6 +29,24 @@ fn pin_on_floor(half_m: f64) -> ObjectSurface {
     ObjectSurface::new(cloud).expect("surface")
 }
 
+/// Plans `request` on `surface` with the default gripper and `model`.
+fn plan_default(
+    surface: &ObjectSurface,
+    request: &PlanRequest,
+    model: &Model,
+) -> grasp_learned::LearnedPlan {
+    let gripper = catalogue::builtin("default").expect("built-in");
+    plan_learned(
+        surface,
+        &gripper,
+        request,
+        model,
+        &Cancel::new(),
+        &mut |_| true,
+    )
+    .expect("plans (the bandit alone if the model cannot)")
+}
+
 /// Plans with the learned explorer, returning how many peaks it found.
 fn peaks_found(surface: &ObjectSurface, cancel: &Cancel) -> Option<usize> {
     let gripper = catalogue::builtin("default").expect("built-in");
@@ -73,25 +91,55 @@ fn a_deadline_past_before_inference_leaves_it_undone() {
 fn a_region_too_large_for_the_network_is_left_to_the_bandit() {
     // 1.2 m across at the model's 2.7 mm pixel: some 450 × 450 pixels, over the limit.
     let surface = pin_on_floor(0.6);
-    let gripper = catalogue::builtin("default").expect("built-in");
-    let model = shipped_model();
     let request = PlanRequest {
         max_isf_runs: 8,
         ..PlanRequest::default()
     };
-    let plan = plan_learned(
-        &surface,
-        &gripper,
-        &request,
-        &model,
-        &Cancel::new(),
-        &mut |_| true,
-    )
-    .expect("the bandit plans");
+    let plan = plan_default(&surface, &request, &shipped_model());
     match &plan.model_error {
         Some(ModelError::Scene(why)) => {
             assert!(why.contains("more than the limit of 102400"), "{why}");
         }
         other => panic!("expected the region refused, got {other:?}"),
     }
+}
+
+/// The same request gets the same grasps from the learned explorer in pools of one and two
+/// threads: the network's strips and the starts read in parallel change how the work is
+/// spread, not what it gives.
+#[test]
+fn same_request_same_learned_grasps_in_pools_of_one_and_two_threads() {
+    let mut cloud: PointCloud = synthetic::plane(0.12, 0.0, 0.003);
+    for (x, y, turn) in [(-0.05, 0.0, 0.0), (0.0, 0.04, 0.6), (0.05, -0.03, 1.2)] {
+        let lying = Pose::from_parts(
+            nalgebra::Translation3::new(x, y, 0.010),
+            nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::z_axis(), turn)
+                * nalgebra::UnitQuaternion::from_axis_angle(
+                    &nalgebra::Vector3::y_axis(),
+                    std::f64::consts::FRAC_PI_2,
+                ),
+        );
+        let pin = synthetic::cylinder(0.010, 0.07, 0.0015, false);
+        cloud.extend(&synthetic::transformed(&pin, &lying));
+    }
+    let surface = ObjectSurface::new(cloud).expect("surface");
+    let model = shipped_model();
+    let request = PlanRequest {
+        max_grasps: 6,
+        max_isf_runs: 40,
+        seed: 3,
+        ..PlanRequest::default()
+    };
+    let plan_in = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool");
+        pool.install(|| plan_default(&surface, &request, &model))
+    };
+    let (one, two) = (plan_in(1), plan_in(2));
+    assert!(one.model_error.is_none(), "{:?}", one.model_error);
+    assert!(!one.result.grasps.is_empty(), "no grasp on three pins");
+    assert_eq!(one.result.grasps, two.result.grasps);
+    assert_eq!(one.result.stats.isf_runs, two.result.stats.isf_runs);
 }
