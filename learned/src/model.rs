@@ -163,6 +163,19 @@ pub struct Maps {
     pub width_fraction: Vec<f32>,
 }
 
+/// The bytes of a model file, its size checked against [`MAX_MODEL_BYTES`] before it is read.
+pub fn read_model_file(path: &Path) -> Result<Vec<u8>, ModelError> {
+    let read_error = |e: std::io::Error| ModelError::Read {
+        path: path.display().to_string(),
+        reason: e.to_string(),
+    };
+    let len = std::fs::metadata(path).map_err(read_error)?.len();
+    if len > MAX_MODEL_BYTES {
+        return Err(ModelError::TooLarge(len));
+    }
+    std::fs::read(path).map_err(read_error)
+}
+
 /// A loaded model: its metadata and ort sessions over its graph.
 pub struct Model {
     info: ModelInfo,
@@ -231,15 +244,7 @@ impl Model {
 
     /// Loads a model file (its size checked before it is read).
     pub fn load(path: &Path) -> Result<Self, ModelError> {
-        let read_error = |e: std::io::Error| ModelError::Read {
-            path: path.display().to_string(),
-            reason: e.to_string(),
-        };
-        let len = std::fs::metadata(path).map_err(read_error)?.len();
-        if len > MAX_MODEL_BYTES {
-            return Err(ModelError::TooLarge(len));
-        }
-        Self::from_bytes(&std::fs::read(path).map_err(read_error)?)
+        Self::from_bytes(&read_model_file(path)?)
     }
 
     /// Its metadata.

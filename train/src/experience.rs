@@ -16,7 +16,7 @@ use std::path::Path;
 use anyhow::Context;
 use grasp_agent::store::{Attempt, CloudArchive, Outcome, Store};
 use grasp_learned::input::input_channels;
-use grasp_planner::math::{Point3, Vector3};
+use grasp_planner::math::{Point3, Pose, Vector3};
 use grasp_planner::plan::{Feedback, Proposal, Scene};
 use grasp_planner::render::HeightMap;
 use grasp_planner::{Cancel, Explorer, Grasp, Gripper, ObjectSurface, PlanRequest};
@@ -69,8 +69,9 @@ pub fn from_store(
         attempts: attempts.len(),
         ..ExperienceReport::default()
     };
-    // Labelled attempts by cloud, in the store's order.
-    let mut by_cloud: BTreeMap<String, Vec<&Attempt>> = BTreeMap::new();
+    // Labelled attempts by cloud, in the store's order, each with its executed grasp's open
+    // width and pose (read once).
+    let mut by_cloud: BTreeMap<String, Vec<Executed<'_>>> = BTreeMap::new();
     for a in &attempts {
         match a.outcome {
             Outcome::Fault => report.faults += 1,
@@ -78,24 +79,27 @@ pub fn from_store(
             Outcome::Success | Outcome::Failed => {
                 if a.gripper_name() != Some(gripper_name) {
                     report.other_gripper += 1;
-                } else if a.executed_grasp().and_then(|g| g.base_from_tool).is_none() {
-                    report.no_grasp += 1;
+                } else if let Some(executed) = Executed::of(a) {
+                    by_cloud
+                        .entry(a.cloud_hash.clone())
+                        .or_default()
+                        .push(executed);
                 } else {
-                    by_cloud.entry(a.cloud_hash.clone()).or_default().push(a);
+                    report.no_grasp += 1;
                 }
             }
         }
     }
     let pixel_m = pixel_for(gripper);
-    let mut ordered: Vec<(String, Vec<&Attempt>)> = by_cloud.into_iter().collect();
-    ordered.sort_by_key(|(_, list)| list[0].id);
+    let mut ordered: Vec<(String, Vec<Executed<'_>>)> = by_cloud.into_iter().collect();
+    ordered.sort_by_key(|(_, list)| list[0].attempt.id);
     let mut scenes = Vec::new();
     for (hash, list) in ordered {
         let Ok(cloud) = CloudArchive::read(clouds_dir, &hash) else {
             report.no_cloud += list.len();
             continue;
         };
-        let map = match render(&cloud, gripper, list[0], pixel_m) {
+        let map = match render(&cloud, gripper, list[0].attempt, pixel_m) {
             Ok(Some(map)) => map,
             Ok(None) => {
                 report.outside_map += list.len();
@@ -107,17 +111,12 @@ pub fn from_store(
             }
         };
         let mut starts = Vec::new();
-        for a in &list {
-            let Some(g) = a.executed_grasp() else {
-                continue;
-            };
-            let Some(pose) = g
-                .base_from_tool
-                .as_ref()
-                .map(grasp_agent::cell::PoseConfig::pose)
-            else {
-                continue;
-            };
+        for Executed {
+            attempt: a,
+            open_width_m,
+            pose,
+        } in &list
+        {
             let Some((u, v)) = map.pixel_of(&Point3::from(pose.translation.vector)) else {
                 report.outside_map += 1;
                 continue;
@@ -130,7 +129,7 @@ pub fn from_store(
                 outcome: RunOutcome::Accepted,
                 lifted: Some(delivered),
                 jaw_angle_rad: map.angle_of(&jaw) as f32,
-                width_fraction: (g.open_width_m / gripper.d_max_m()) as f32,
+                width_fraction: (open_width_m / gripper.d_max_m()) as f32,
             });
             report.used += 1;
             report.delivered += usize::from(delivered);
@@ -140,7 +139,7 @@ pub fn from_store(
         }
         scenes.push(SceneRecord {
             preset: EXPERIENCE_PRESET.into(),
-            seed: list[0].id.max(0) as u64,
+            seed: list[0].attempt.id.max(0) as u64,
             parts: Vec::new(),
             width_px: map.width_px,
             height_px: map.height_px,
@@ -158,6 +157,26 @@ pub fn from_store(
         },
         report,
     ))
+}
+
+/// An attempt that executed a grasp: the grasp's open width and its pose in the robot base
+/// frame, read once from the stored plan.
+struct Executed<'a> {
+    attempt: &'a Attempt,
+    open_width_m: f64,
+    pose: Pose,
+}
+
+impl<'a> Executed<'a> {
+    /// `attempt`'s executed grasp, if it has one with a pose.
+    fn of(attempt: &'a Attempt) -> Option<Self> {
+        let grasp = attempt.executed_grasp()?;
+        Some(Self {
+            attempt,
+            open_width_m: grasp.open_width_m,
+            pose: grasp.base_from_tool.as_ref()?.pose(),
+        })
+    }
 }
 
 /// The height map the learned explorer renders of `cloud` planned as `attempt` asked

@@ -238,15 +238,7 @@ fn read_datasets(paths: &[PathBuf]) -> anyhow::Result<Dataset> {
 
 /// The network and metadata of the model to fine-tune, checked against the dataset.
 fn read_init(path: &Path, dataset: &Dataset) -> anyhow::Result<(Fcn, ModelInfo)> {
-    let len = std::fs::metadata(path)
-        .with_context(|| format!("reading {}", path.display()))?
-        .len();
-    anyhow::ensure!(
-        len <= grasp_learned::model::MAX_MODEL_BYTES,
-        "{} is larger than a model may be",
-        path.display()
-    );
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let bytes = grasp_learned::model::read_model_file(path)?;
     let info = ModelInfo::from_onnx(&bytes).with_context(|| path.display().to_string())?;
     let net = Fcn::from_onnx(&bytes).with_context(|| path.display().to_string())?;
     anyhow::ensure!(
