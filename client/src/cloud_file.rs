@@ -329,33 +329,9 @@ fn check_pcd_claims(reader: &mut impl std::io::BufRead, file_len: u64) -> Result
     Ok(())
 }
 
-/// Writes a cloud as binary little-endian PLY (`x y z` and `nx ny nz` when it has normals).
+/// Writes a cloud as binary little-endian PLY ([`PointCloud::ply_bytes`]).
 pub fn write_ply(path: &Path, cloud: &PointCloud) -> std::io::Result<()> {
-    use std::io::Write;
-    let mut out = std::io::BufWriter::new(std::fs::File::create(path)?);
-    write!(
-        out,
-        "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n",
-        cloud.len()
-    )?;
-    if cloud.normals().is_some() {
-        write!(
-            out,
-            "property float nx\nproperty float ny\nproperty float nz\n"
-        )?;
-    }
-    writeln!(out, "end_header")?;
-    for (i, p) in cloud.points().iter().enumerate() {
-        for c in [p.x, p.y, p.z] {
-            out.write_all(&c.to_le_bytes())?;
-        }
-        if let Some(n) = cloud.normals() {
-            for c in [n[i].x, n[i].y, n[i].z] {
-                out.write_all(&c.to_le_bytes())?;
-            }
-        }
-    }
-    out.flush()
+    std::fs::write(path, cloud.ply_bytes())
 }
 
 #[cfg(test)]

@@ -175,6 +175,35 @@ impl PointCloud {
         self.normals.as_deref()
     }
 
+    /// The cloud as a binary little-endian PLY file: `x y z` as `float`, and `nx ny nz` when
+    /// it has normals; the one PLY writer (the sim's scene directories, the client's files,
+    /// the robot agent's kept clouds).
+    #[must_use]
+    pub fn ply_bytes(&self) -> Vec<u8> {
+        let mut header = format!(
+            "ply\nformat binary_little_endian 1.0\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\n",
+            self.len()
+        );
+        if self.normals.is_some() {
+            header.push_str("property float nx\nproperty float ny\nproperty float nz\n");
+        }
+        header.push_str("end_header\n");
+        let per_point = if self.normals.is_some() { 24 } else { 12 };
+        let mut out = Vec::with_capacity(header.len() + self.len() * per_point);
+        out.extend_from_slice(header.as_bytes());
+        for (i, p) in self.points.iter().enumerate() {
+            for c in [p.x, p.y, p.z] {
+                out.extend_from_slice(&c.to_le_bytes());
+            }
+            if let Some(n) = &self.normals {
+                for c in [n[i].x, n[i].y, n[i].z] {
+                    out.extend_from_slice(&c.to_le_bytes());
+                }
+            }
+        }
+        out
+    }
+
     /// The points inside `region`, with their normals.
     #[must_use]
     pub fn crop(&self, region: &Aabb) -> Self {

@@ -4,7 +4,6 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use grasp_planner::PointCloud;
 use grasp_planner::math::Pose;
 use grasp_planner::render::{self, DepthImage};
 use serde::{Deserialize, Serialize};
@@ -64,26 +63,6 @@ fn file_err(path: &Path) -> impl FnOnce(std::io::Error) -> IoError + '_ {
         path: path.to_owned(),
         source,
     }
-}
-
-/// The cloud as a binary little-endian PLY: `x y z nx ny nz` as `float`, metres (normals are
-/// written as zero when the cloud has none).
-#[must_use]
-pub fn ply_bytes(cloud: &PointCloud) -> Vec<u8> {
-    let header = format!(
-        "ply\nformat binary_little_endian 1.0\ncomment grasp-sim cloud, metres, robot base frame\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty float nx\nproperty float ny\nproperty float nz\nend_header\n",
-        cloud.len()
-    );
-    let mut out = Vec::with_capacity(header.len() + cloud.len() * 24);
-    out.extend_from_slice(header.as_bytes());
-    let zero = nalgebra::Vector3::zeros();
-    for (i, p) in cloud.points().iter().enumerate() {
-        let n = cloud.normals().map_or(&zero, |n| &n[i]);
-        for c in [p.x, p.y, p.z, n.x, n.y, n.z] {
-            out.extend_from_slice(&c.to_le_bytes());
-        }
-    }
-    out
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), IoError> {
@@ -148,9 +127,9 @@ pub fn write_depth_pngs(
 /// `depth.png`, `depth_jet.png` (the merged cloud seen from the first camera) and `scene.json`.
 pub fn write_scene_dir(dir: &Path, sim: &SimScene) -> Result<(), IoError> {
     std::fs::create_dir_all(dir).map_err(file_err(dir))?;
-    write_file(&dir.join("cloud.ply"), &ply_bytes(&sim.cloud))?;
+    write_file(&dir.join("cloud.ply"), &sim.cloud.ply_bytes())?;
     for (k, s) in sim.scans.iter().enumerate() {
-        write_file(&dir.join(format!("cloud_cam{k}.ply")), &ply_bytes(&s.cloud))?;
+        write_file(&dir.join(format!("cloud_cam{k}.ply")), &s.cloud.ply_bytes())?;
     }
     if let Some(camera) = sim.scene.cameras.first() {
         let image = render::render_depth(sim.cloud.points(), &camera.intrinsics, &camera.pose(), 1);
@@ -252,6 +231,7 @@ pub fn stderr_progress(msg: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use grasp_planner::PointCloud;
 
     #[test]
     fn ply_has_a_header_and_24_bytes_per_point() {
@@ -260,7 +240,7 @@ mod tests {
             vec![nalgebra::Vector3::new(0.0, 0.0, 1.0)],
         )
         .unwrap();
-        let bytes = ply_bytes(&cloud);
+        let bytes = cloud.ply_bytes();
         let text = String::from_utf8_lossy(&bytes);
         let end = text.find("end_header\n").unwrap() + "end_header\n".len();
         assert!(

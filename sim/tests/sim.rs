@@ -8,7 +8,7 @@
 )]
 
 use grasp_planner::math::{Point3, Vector3, pose_from_axes};
-use grasp_sim::io::{ply_bytes, read_scene_dir, write_scene_dir};
+use grasp_sim::io::{read_scene_dir, write_scene_dir};
 use grasp_sim::{
     BIN_LABEL, FRICTION, LiftFailure, LiftParams, Preset, Scene, SceneConfig, SceneMesh, SimScene,
     generate_scene, lift_test,
@@ -28,15 +28,15 @@ fn scene_of(preset: Preset, seed: u64, parts: &[&str]) -> SimScene {
 fn scenes_repeat_byte_for_byte_from_their_seed() {
     let a = scene_of(Preset::Light, 11, &[]);
     let b = scene_of(Preset::Light, 11, &[]);
-    assert_eq!(ply_bytes(&a.cloud), ply_bytes(&b.cloud));
+    assert_eq!(a.cloud.ply_bytes(), b.cloud.ply_bytes());
     assert_eq!(
         serde_json::to_string(&a.scene).unwrap(),
         serde_json::to_string(&b.scene).unwrap()
     );
     let c = scene_of(Preset::Light, 12, &[]);
     assert_ne!(
-        ply_bytes(&a.cloud),
-        ply_bytes(&c.cloud),
+        a.cloud.ply_bytes(),
+        c.cloud.ply_bytes(),
         "another seed gives another scene"
     );
 }
