@@ -50,6 +50,13 @@ const RECOVERY_BACKOFF: Duration = Duration::from_millis(100);
 /// The pause after the planning service failed to answer, doubling with each failure in a
 /// row (up to 16 times).
 const PLAN_BACKOFF: Duration = Duration::from_millis(250);
+/// The pause before planning again after the service failed to answer for the
+/// `in_a_row`-th time in a row: as long as a shedding server said (its retry pushback), or
+/// else [`PLAN_BACKOFF`], doubling with each failure in a row up to 16 times.
+fn pause_after_service_failure(retry_after: Option<Duration>, in_a_row: u32) -> Duration {
+    retry_after.unwrap_or(PLAN_BACKOFF * 2u32.pow(in_a_row.clamp(1, 5) - 1))
+}
+
 /// Points this close to a wall are the wall when deciding whether the bin is empty, metres.
 const WALL_MARGIN_M: f32 = 0.005;
 
@@ -522,12 +529,12 @@ impl Agent {
             self.status.attempt("failed");
             let stop = tally.failed(false, limits.max_failures_in_a_row);
             if plan.service_failed && stop.is_none() {
-                // The client has tried every endpoint: give the service time to come back,
-                // as long as a shedding server said, or backing off.
-                let backoff = plan
-                    .retry_after
-                    .unwrap_or(PLAN_BACKOFF * 2u32.pow(tally.in_a_row.min(4) - 1));
-                tokio::time::sleep(backoff).await;
+                // The client has tried every endpoint: give the service time to come back.
+                tokio::time::sleep(pause_after_service_failure(
+                    plan.retry_after,
+                    tally.in_a_row,
+                ))
+                .await;
             }
             return Ok(stop);
         }
@@ -1214,4 +1221,22 @@ fn grasps_json(grasps: &[v1::Grasp]) -> Value {
         })
         .collect();
     serde_json::to_value(stored).unwrap_or(Value::Null)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_shedding_servers_turn_is_waited_for_else_the_backoff_doubles() {
+        let turn = Duration::from_millis(1234);
+        assert_eq!(pause_after_service_failure(Some(turn), 3), turn);
+        let waits: Vec<Duration> = (1..=7)
+            .map(|n| pause_after_service_failure(None, n))
+            .collect();
+        assert_eq!(waits[0], PLAN_BACKOFF);
+        assert_eq!(waits[1], 2 * PLAN_BACKOFF);
+        assert_eq!(waits[4], 16 * PLAN_BACKOFF);
+        assert_eq!(waits[6], 16 * PLAN_BACKOFF, "capped at 16 times");
+    }
 }
