@@ -268,7 +268,7 @@ impl Model {
     /// The start maps of `map` (rendered at [`ModelInfo::pixel_m`]).
     pub fn predict(&self, map: &HeightMap) -> Result<Maps, ModelError> {
         let (w, h) = (map.width_px as usize, map.height_px as usize);
-        let data = self.outputs(&input_channels(map, self.info.height_scale_m), h, w)?;
+        let data = self.outputs(input_channels(map, self.info.height_scale_m), h, w)?;
         let n = w * h;
         let quality = data[..n]
             .iter()
@@ -293,39 +293,34 @@ impl Model {
     /// The network's raw outputs on `input` (`[CHANNELS][h][w]`), `[OUTPUTS][h][w]`: its row
     /// strips ([`INFERENCE_STRIPS`]) run in parallel, each with its halo, and their kept rows
     /// put together.
-    fn outputs(&self, input: &[f32], h: usize, w: usize) -> Result<Vec<f32>, ModelError> {
+    fn outputs(&self, input: Vec<f32>, h: usize, w: usize) -> Result<Vec<f32>, ModelError> {
         let strips = self.strips(h);
         if strips.len() == 1 {
-            return self.run(0, input.to_vec(), h, w);
+            return self.run(0, input, h, w);
         }
         let halo = self.halo_px.unwrap_or(0);
-        let kept: Vec<Result<Vec<f32>, ModelError>> = strips
+        // Each strip's rows with their halo, `[from, to)`, and its outputs over them.
+        let ran: Vec<_> = strips
             .par_iter()
             .enumerate()
-            .map(|(k, &(start, end))| {
+            .map(|(k, &(start, end))| -> Result<_, ModelError> {
                 let (from, to) = (start.saturating_sub(halo), (end + halo).min(h));
-                let rows = to - from;
-                let mut strip = Vec::with_capacity(CHANNELS * rows * w);
+                let mut strip = Vec::with_capacity(CHANNELS * (to - from) * w);
                 for c in 0..CHANNELS {
                     strip.extend_from_slice(&input[(c * h + from) * w..(c * h + to) * w]);
                 }
-                let out = self.run(k, strip, rows, w)?;
-                let mut kept = Vec::with_capacity(OUTPUTS * (end - start) * w);
-                for c in 0..OUTPUTS {
-                    let first = (c * rows + start - from) * w;
-                    kept.extend_from_slice(&out[first..first + (end - start) * w]);
-                }
-                Ok(kept)
+                Ok((from, to, self.run(k, strip, to - from, w)?))
             })
             .collect();
         let n = w * h;
         let mut data = vec![0.0f32; OUTPUTS * n];
-        for (&(start, end), out) in strips.iter().zip(kept) {
-            let out = out?;
-            let len = (end - start) * w;
+        for (&(start, end), ran) in strips.iter().zip(ran) {
+            let (from, to, out) = ran?;
+            let rows = to - from;
             for c in 0..OUTPUTS {
+                let first = (c * rows + start - from) * w;
                 data[c * n + start * w..c * n + end * w]
-                    .copy_from_slice(&out[c * len..(c + 1) * len]);
+                    .copy_from_slice(&out[first..first + (end - start) * w]);
             }
         }
         Ok(data)
@@ -378,7 +373,7 @@ mod tests {
             })
             .collect();
         let whole = model.run(0, input.clone(), h, w).unwrap();
-        let split = model.outputs(&input, h, w).unwrap();
+        let split = model.outputs(input, h, w).unwrap();
         assert_eq!(whole.len(), OUTPUTS * h * w);
         let worst = whole
             .iter()
