@@ -28,7 +28,7 @@ use crate::dataset::{Dataset, HEIGHT_SCALE_M, RunOutcome, SceneRecord, StartReco
 pub const EXPERIENCE_PRESET: &str = "experience";
 
 /// What became of the store's attempts.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
 pub struct ExperienceReport {
     /// Attempts in the store.
     pub attempts: usize,
@@ -47,6 +47,8 @@ pub struct ExperienceReport {
     /// Left out: the cloud was not kept, is no longer there, or does not read back as a
     /// cloud the planner accepts.
     pub no_cloud: usize,
+    /// Why each of those clouds was left out: `HASH: reason`.
+    pub unusable_clouds: Vec<String>,
     /// Left out: the grasp's TCP is outside the rendered region.
     pub outside_map: usize,
     /// Distinct clouds, one scene each.
@@ -95,18 +97,18 @@ pub fn from_store(
     ordered.sort_by_key(|(_, list)| list[0].attempt.id);
     let mut scenes = Vec::new();
     for (hash, list) in ordered {
-        let Ok(cloud) = CloudArchive::read(clouds_dir, &hash) else {
-            report.no_cloud += list.len();
-            continue;
-        };
-        let map = match render(&cloud, gripper, list[0].attempt, pixel_m) {
+        let rendered = CloudArchive::read(clouds_dir, &hash)
+            .map_err(anyhow::Error::from)
+            .and_then(|cloud| render(&cloud, gripper, list[0].attempt, pixel_m));
+        let map = match rendered {
             Ok(Some(map)) => map,
             Ok(None) => {
                 report.outside_map += list.len();
                 continue;
             }
-            Err(_) => {
+            Err(e) => {
                 report.no_cloud += list.len();
+                report.unusable_clouds.push(format!("{hash}: {e:#}"));
                 continue;
             }
         };

@@ -209,6 +209,9 @@ fn make_experience(store: &Path, clouds: &Path, gripper: &str, out: &Path) -> an
         report.no_cloud,
         report.outside_map
     );
+    for why in &report.unusable_clouds {
+        eprintln!("experience: cloud left out: {why}");
+    }
     anyhow::ensure!(
         report.used > 0,
         "no attempt of {} could be used",
