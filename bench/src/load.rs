@@ -406,8 +406,9 @@ async fn many_clients(
                             seen.ok += 1;
                             retry = first_retry;
                         }
-                        Err(e @ ClientError::Status(_))
-                            if matches!(&e, ClientError::Status(s) if s.code() == grasp_client::Code::ResourceExhausted) =>
+                        Err(e)
+                            if matches!(&e, ClientError::Status(s)
+                                if s.code() == grasp_client::Code::ResourceExhausted) =>
                         {
                             seen.shed_ms.push(ms(t.elapsed()));
                             // The server's turn when it gives one, else backing off.
