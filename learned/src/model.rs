@@ -2,7 +2,7 @@
 //! pure-Rust tract backend.
 
 use std::path::Path;
-use std::sync::{Mutex, Once, OnceLock};
+use std::sync::{Arc, Mutex, Once, OnceLock};
 
 use grasp_planner::render::HeightMap;
 use prost::Message;
@@ -176,16 +176,96 @@ pub fn read_model_file(path: &Path) -> Result<Vec<u8>, ModelError> {
     std::fs::read(path).map_err(read_error)
 }
 
+/// Image sizes whose fixed-size sessions one model keeps (the least recently used goes
+/// first). A cell's region of interest is the same scan after scan, so its one or two strip
+/// sizes stay planned; a size met for the first time costs a plan of about 4 ms.
+pub const MAX_PLANNED_SIZES: usize = 8;
+
 /// A loaded model: its metadata and ort sessions over its graph.
 pub struct Model {
     info: ModelInfo,
-    /// One per strip ([`INFERENCE_STRIPS`]); ort's sessions run one call at a time.
-    sessions: Vec<Mutex<ort::session::Session>>,
-    /// Half the network's receptive field, pixels, when the graph is a chain of
-    /// convolutions whose field is known ([`Fcn::from_onnx`]); otherwise each image runs
-    /// whole.
-    halo_px: Option<usize>,
+    graph: Graph,
     bytes_len: usize,
+}
+
+/// How a model's graph runs.
+enum Graph {
+    /// A chain of convolutions ([`Fcn::from_onnx`]), whose receptive field is known: an image
+    /// runs in row strips, and each strip size gets sessions over the graph re-exported with
+    /// that size fixed ([`Fcn::to_onnx_sized`]), which tract plans about three times faster
+    /// to run than the symbolic graph.
+    Chain {
+        net: Fcn,
+        /// Half the receptive field, pixels.
+        halo_px: usize,
+        sizes: Mutex<PlannedSizes>,
+    },
+    /// Any other graph ort runs: one session over the file's symbolic graph, each image whole.
+    Other(Mutex<ort::session::Session>),
+}
+
+/// One session slot per strip (ort's sessions run one call at a time), filled when the strip
+/// first runs at that size.
+type Slots = Arc<[Mutex<Option<ort::session::Session>>]>;
+
+/// The fixed-size sessions of a chain, by image size.
+#[derive(Default)]
+struct PlannedSizes {
+    /// `(rows, cols)`, when it was last used, and its slots.
+    entries: Vec<((usize, usize), u64, Slots)>,
+    clock: u64,
+}
+
+impl PlannedSizes {
+    /// The session slots for `rows × cols`, made (and the least recently used size dropped)
+    /// if it is new.
+    fn slots(&mut self, rows: usize, cols: usize) -> Slots {
+        self.clock += 1;
+        let clock = self.clock;
+        if let Some(entry) = self.entries.iter_mut().find(|e| e.0 == (rows, cols)) {
+            entry.1 = clock;
+            return Arc::clone(&entry.2);
+        }
+        if self.entries.len() >= MAX_PLANNED_SIZES
+            && let Some(oldest) = (0..self.entries.len()).min_by_key(|&i| self.entries[i].1)
+        {
+            self.entries.swap_remove(oldest);
+        }
+        let slots: Slots = (0..INFERENCE_STRIPS).map(|_| Mutex::new(None)).collect();
+        self.entries.push(((rows, cols), clock, Arc::clone(&slots)));
+        slots
+    }
+}
+
+/// Locks `m`, taking the value of a poisoned lock (a panic elsewhere does not stop inference).
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// An ort session over an ONNX graph: tract's optimised plan (its fused, vectorised
+/// convolutions; the plain typed graph runs several times slower), one thread.
+fn session(bytes: &[u8]) -> Result<ort::session::Session, ModelError> {
+    Ok(ort::session::Session::builder(environment()?)?
+        .with_optimization_level(ort::session::builder::GraphOptimizationLevel::Level3)?
+        .with_intra_threads(1)?
+        .commit_from_memory(bytes)?)
+}
+
+/// Runs `session` on `[1, CHANNELS, rows, w]`, giving `[OUTPUTS][rows][w]`.
+fn run_session(
+    session: &mut ort::session::Session,
+    input: Vec<f32>,
+    rows: usize,
+    w: usize,
+) -> Result<Vec<f32>, ModelError> {
+    let tensor = ort::value::Tensor::from_array(([1usize, CHANNELS, rows, w], input))?;
+    let outputs = session.run(ort::inputs![tensor])?;
+    let (shape, data) = outputs[0].try_extract_tensor::<f32>()?;
+    let dims: Vec<i64> = shape.iter().copied().collect();
+    if dims != [1, OUTPUTS as i64, rows as i64, w as i64] {
+        return Err(ModelError::BadOutput(dims));
+    }
+    Ok(data.to_vec())
 }
 
 impl std::fmt::Debug for Model {
@@ -210,36 +290,38 @@ fn environment() -> Result<&'static ort::environment::Environment, ModelError> {
 }
 
 impl Model {
-    /// Loads a model from ONNX bytes: its metadata, then the graph through ort.
+    /// Loads a model from ONNX bytes: its metadata, then the graph through ort, run once on
+    /// a small image so a graph ort cannot run is refused here rather than on a request.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self, ModelError> {
         if bytes.len() as u64 > MAX_MODEL_BYTES {
             return Err(ModelError::TooLarge(bytes.len() as u64));
         }
         let info = ModelInfo::from_onnx(bytes)?;
-        let halo_px = Fcn::from_onnx(bytes)
-            .ok()
-            .map(|net| net.receptive_field_px() / 2);
-        let sessions = (0..if halo_px.is_some() {
-            INFERENCE_STRIPS
-        } else {
-            1
-        })
-            .map(|_| {
-                // tract only optimises the graph (its fused, vectorised convolutions) when
-                // asked; the plain typed graph runs several times slower.
-                let session = ort::session::Session::builder(environment()?)?
-                    .with_optimization_level(ort::session::builder::GraphOptimizationLevel::Level3)?
-                    .with_intra_threads(1)?
-                    .commit_from_memory(bytes)?;
-                Ok(Mutex::new(session))
-            })
-            .collect::<Result<_, ModelError>>()?;
-        Ok(Self {
+        let graph = match Fcn::from_onnx(bytes) {
+            Ok(net) => Graph::Chain {
+                halo_px: net.receptive_field_px() / 2,
+                net,
+                sizes: Mutex::new(PlannedSizes::default()),
+            },
+            Err(_) => Graph::Other(Mutex::new(session(bytes)?)),
+        };
+        let model = Self {
             info,
-            sessions,
-            halo_px,
+            graph,
             bytes_len: bytes.len(),
-        })
+        };
+        let side = 3;
+        let zeros = vec![0.0; CHANNELS * side * side];
+        match &model.graph {
+            Graph::Chain { net, .. } => run_session(
+                &mut session(&net.to_onnx_sized(&model.info, side, side))?,
+                zeros,
+                side,
+                side,
+            )?,
+            Graph::Other(_) => model.run(0, zeros, side, side)?,
+        };
+        Ok(model)
     }
 
     /// Loads a model file (its size checked before it is read).
@@ -256,12 +338,20 @@ impl Model {
     /// The strips `map`'s rows are run in: kept rows `[start, end)`, each strip at least a
     /// halo high (a smaller image runs whole).
     fn strips(&self, height_px: usize) -> Vec<(usize, usize)> {
-        let count = self.sessions.len();
-        match self.halo_px {
+        let count = INFERENCE_STRIPS;
+        match self.halo_px() {
             Some(halo) if count > 1 && height_px >= count * halo.max(1) => (0..count)
                 .map(|k| (k * height_px / count, (k + 1) * height_px / count))
                 .collect(),
             _ => vec![(0, height_px)],
+        }
+    }
+
+    /// Half the receptive field, pixels, when the graph is a chain whose field is known.
+    fn halo_px(&self) -> Option<usize> {
+        match &self.graph {
+            Graph::Chain { halo_px, .. } => Some(*halo_px),
+            Graph::Other(_) => None,
         }
     }
 
@@ -298,7 +388,7 @@ impl Model {
         if strips.len() == 1 {
             return self.run(0, input, h, w);
         }
-        let halo = self.halo_px.unwrap_or(0);
+        let halo = self.halo_px().unwrap_or(0);
         // Each strip's rows with their halo, `[from, to)`, and its outputs over them.
         let ran: Vec<_> = strips
             .par_iter()
@@ -326,7 +416,8 @@ impl Model {
         Ok(data)
     }
 
-    /// Runs session `k` on `[1, CHANNELS, rows, w]`, giving `[OUTPUTS][rows][w]`.
+    /// Runs strip `k`'s session for a `rows × w` image on `[1, CHANNELS, rows, w]`, giving
+    /// `[OUTPUTS][rows][w]`; a chain's session for that size is made on first use.
     fn run(
         &self,
         k: usize,
@@ -334,17 +425,18 @@ impl Model {
         rows: usize,
         w: usize,
     ) -> Result<Vec<f32>, ModelError> {
-        let tensor = ort::value::Tensor::from_array(([1usize, CHANNELS, rows, w], input))?;
-        let mut session = self.sessions[k]
-            .lock()
-            .unwrap_or_else(std::sync::PoisonError::into_inner);
-        let outputs = session.run(ort::inputs![tensor])?;
-        let (shape, data) = outputs[0].try_extract_tensor::<f32>()?;
-        let dims: Vec<i64> = shape.iter().copied().collect();
-        if dims != [1, OUTPUTS as i64, rows as i64, w as i64] {
-            return Err(ModelError::BadOutput(dims));
+        match &self.graph {
+            Graph::Other(session) => run_session(&mut lock(session), input, rows, w),
+            Graph::Chain { net, sizes, .. } => {
+                let slots = lock(sizes).slots(rows, w);
+                let mut slot = lock(&slots[k]);
+                let session = match &mut *slot {
+                    Some(session) => session,
+                    empty => empty.insert(session(&net.to_onnx_sized(&self.info, rows, w))?),
+                };
+                run_session(session, input, rows, w)
+            }
         }
-        Ok(data.to_vec())
     }
 }
 
@@ -359,7 +451,7 @@ mod tests {
     fn strips_with_their_halo_give_the_whole_image_outputs() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
         let model = Model::load(&path).unwrap();
-        let halo = model.halo_px.unwrap();
+        let halo = model.halo_px().unwrap();
         assert_eq!(halo, Fcn::RECEPTIVE_FIELD_PX / 2);
         let (h, w) = (97usize, 61usize);
         assert_eq!(model.strips(h).len(), INFERENCE_STRIPS);
@@ -372,7 +464,9 @@ mod tests {
                 ((state >> 40) as f32 / (1u64 << 24) as f32) - 0.5
             })
             .collect();
-        let whole = model.run(0, input.clone(), h, w).unwrap();
+        // The file's own graph, symbolic in its size, run whole.
+        let bytes = read_model_file(&path).unwrap();
+        let whole = run_session(&mut session(&bytes).unwrap(), input.clone(), h, w).unwrap();
         let split = model.outputs(input, h, w).unwrap();
         assert_eq!(whole.len(), OUTPUTS * h * w);
         let worst = whole
@@ -386,5 +480,32 @@ mod tests {
         );
         // Too short an image for its strips runs whole.
         assert_eq!(model.strips(halo), vec![(0, halo)]);
+    }
+
+    /// Sizes past [`MAX_PLANNED_SIZES`] push out the least recently used, and a size planned
+    /// again gives the same outputs.
+    #[test]
+    fn planned_sizes_are_bounded_and_replanned_the_same() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
+        let model = Model::load(&path).unwrap();
+        let image = |h: usize, w: usize| -> Vec<f32> {
+            (0..CHANNELS * h * w)
+                .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
+                .collect()
+        };
+        let first = model.outputs(image(40, 33), 40, 33).unwrap();
+        let Graph::Chain { sizes, .. } = &model.graph else {
+            panic!("the shipped model is a chain");
+        };
+        let planned = || lock(sizes).entries.iter().map(|e| e.0).collect::<Vec<_>>();
+        // Two strips of 20 rows, each with its 15-row halo.
+        assert_eq!(planned(), [(35, 33)]);
+        // Images too short for strips run whole, each a new size.
+        for w in 0..MAX_PLANNED_SIZES {
+            model.outputs(image(20, 10 + w), 20, 10 + w).unwrap();
+        }
+        assert_eq!(planned().len(), MAX_PLANNED_SIZES);
+        assert!(!planned().contains(&(35, 33)), "{:?}", planned());
+        assert_eq!(model.outputs(image(40, 33), 40, 33).unwrap(), first);
     }
 }

@@ -104,9 +104,21 @@ impl Fcn {
     }
 
     /// The network as an ONNX model (opset 13): input `height_map` `[1, CHANNELS, H, W]`,
-    /// output `maps` `[1, OUTPUTS, H, W]`, `info` in the metadata.
+    /// output `maps` `[1, OUTPUTS, H, W]`, `info` in the metadata. `H` and `W` are symbolic:
+    /// the model file runs on an image of any size.
     #[must_use]
     pub fn to_onnx(&self, info: &ModelInfo) -> Vec<u8> {
+        self.onnx_with(info, None)
+    }
+
+    /// The same graph with its image fixed at `rows × cols`, which tract plans for that size
+    /// (about three times faster to run than the symbolic graph).
+    #[must_use]
+    pub fn to_onnx_sized(&self, info: &ModelInfo, rows: usize, cols: usize) -> Vec<u8> {
+        self.onnx_with(info, Some((rows, cols)))
+    }
+
+    fn onnx_with(&self, info: &ModelInfo, size: Option<(usize, usize)>) -> Vec<u8> {
         let mut nodes = Vec::new();
         let mut initializers = Vec::new();
         let mut input = crate::model::INPUT_NAME.to_owned();
@@ -178,8 +190,8 @@ impl Fcn {
                         dim: vec![
                             fixed(1),
                             fixed(channels as i64),
-                            symbol("height"),
-                            symbol("width"),
+                            size.map_or_else(|| symbol("height"), |(r, _)| fixed(r as i64)),
+                            size.map_or_else(|| symbol("width"), |(_, c)| fixed(c as i64)),
                         ],
                     }),
                 }),
@@ -211,8 +223,11 @@ impl Fcn {
 
 impl Fcn {
     /// The network an ONNX model of [`Fcn::to_onnx`]'s form holds: a chain of `Conv` nodes,
-    /// each optionally followed by a `Relu`, with their weights as float initializers. This is
-    /// how a shipped model is read back to be fine-tuned; any other graph is refused.
+    /// each optionally followed by a `Relu`, with their weights as float initializers, each
+    /// convolution square, unit-stride, ungrouped and padded to keep the image size. This is
+    /// how a shipped model is read back to be fine-tuned, and what inference re-exports at a
+    /// fixed size; any other graph is refused, so the network read back computes exactly
+    /// what the file's graph does.
     pub fn from_onnx(bytes: &[u8]) -> Result<Self, ModelError> {
         let bad = |why: String| ModelError::NotOnnx(format!("not an explorer network: {why}"));
         let model =
@@ -269,6 +284,7 @@ impl Fcn {
                         }
                         _ => return Err(bad(format!("{} is not a square odd kernel", node.name))),
                     };
+                    keeps_the_image_size(node, kernel, dilation).map_err(bad)?;
                     let [_, w, b] = node.input.as_slice() else {
                         return Err(bad(format!("{} has no weight and bias", node.name)));
                     };
@@ -305,6 +321,45 @@ impl Fcn {
         }
         Ok(Self { layers })
     }
+}
+
+/// Checks that `Conv` node `node` of a square `kernel` at `dilation` is unit-stride,
+/// ungrouped and padded to keep the image size, and has no attribute besides those; the
+/// error says which attribute differs.
+fn keeps_the_image_size(
+    node: &onnx::NodeProto,
+    kernel: usize,
+    dilation: usize,
+) -> Result<(), String> {
+    // ONNX pads nothing unless told: a kernel wider than one tap must say it keeps the size.
+    let same = (dilation * (kernel - 1) / 2) as i64;
+    let mut padded = same == 0;
+    for a in &node.attribute {
+        let fits = match a.name.as_str() {
+            "kernel_shape" | "dilations" => true,
+            "pads" => {
+                padded = a.ints == [same; 4];
+                padded
+            }
+            "strides" => a.ints == [1, 1],
+            "group" => a.i == 1,
+            _ => false,
+        };
+        if !fits {
+            return Err(format!(
+                "{} has an attribute {} this reader does not take (only unit-stride, \
+                 ungrouped convolutions padded to keep the image size)",
+                node.name, a.name
+            ));
+        }
+    }
+    if !padded {
+        return Err(format!(
+            "{} does not pad {same} pixels on each side to keep the image size",
+            node.name
+        ));
+    }
+    Ok(())
 }
 
 impl ConvLayer {
@@ -412,5 +467,50 @@ mod tests {
         }
         let err = Fcn::from_onnx(&model.encode_to_vec()).unwrap_err();
         assert!(err.to_string().contains("conv0.weight"), "{err}");
+        // Convolutions that do not keep the image size: a stride, and no padding.
+        let changed = |edit: &dyn Fn(&mut Vec<onnx::AttributeProto>)| {
+            let mut model =
+                onnx::ModelProto::decode(&Fcn::standard().to_onnx(&info())[..]).unwrap();
+            if let Some(g) = model.graph.as_mut() {
+                edit(&mut g.node[2].attribute);
+            }
+            Fcn::from_onnx(&model.encode_to_vec())
+                .unwrap_err()
+                .to_string()
+        };
+        let err = changed(&|attributes| {
+            for a in attributes.iter_mut().filter(|a| a.name == "strides") {
+                a.ints = vec![2, 2];
+            }
+        });
+        assert!(err.contains("strides"), "{err}");
+        let err = changed(&|a| a.retain(|a| a.name != "pads"));
+        assert!(err.contains("does not pad 2 pixels"), "{err}");
+    }
+
+    #[test]
+    fn a_sized_export_fixes_the_image_and_reads_back_the_same_network() {
+        let net = Fcn::from_onnx(include_bytes!("../../models/default.onnx")).unwrap();
+        let sized = net.to_onnx_sized(&info(), 83, 175);
+        assert_eq!(Fcn::from_onnx(&sized).unwrap(), net);
+        let model = onnx::ModelProto::decode(&sized[..]).unwrap();
+        let graph = model.graph.unwrap();
+        for value in [&graph.input[0], &graph.output[0]] {
+            let dims: Vec<_> = value
+                .r#type
+                .as_ref()
+                .unwrap()
+                .tensor_type
+                .as_ref()
+                .unwrap()
+                .shape
+                .as_ref()
+                .unwrap()
+                .dim
+                .iter()
+                .map(|d| d.dim_value)
+                .collect();
+            assert_eq!(dims[2..], [Some(83), Some(175)]);
+        }
     }
 }
