@@ -25,7 +25,7 @@ use std::time::Duration;
 use anyhow::Context;
 use grasp_proto::v1::grasp_planner_server::GraspPlannerServer;
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 
 pub use config::Config;
@@ -53,6 +53,14 @@ async fn bind(config: &Config) -> anyhow::Result<(TcpListener, TcpListener, Boun
         admin: admin_listener.local_addr()?,
     };
     Ok((grpc_listener, admin_listener, bound))
+}
+
+/// The gRPC listener's connections, each with Nagle's algorithm off (`TCP_NODELAY`). A reply's
+/// headers, message and trailers leave as small writes, and with Nagle on, the last of them
+/// waits for the client's delayed acknowledgement: about 9 ms on every other call, measured
+/// on loopback. tonic's own `tcp_nodelay` does not apply to a listener it is handed.
+fn incoming(listener: TcpListener) -> TcpIncoming {
+    TcpIncoming::from(listener).with_nodelay(Some(true))
 }
 
 /// Validates `config`, binds both ports, reports them through `on_bound`, and serves until
@@ -142,7 +150,7 @@ pub async fn run(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(planner)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(grpc_listener), async {
+        .serve_with_incoming_shutdown(incoming(grpc_listener), async {
             let _ = stop_rx.await;
         });
     let mut serve = std::pin::pin!(serve);
@@ -244,5 +252,26 @@ async fn watch_models(shared: Arc<Shared>, period_s: f64) {
             Ok(None) => return,
             Err(e) => tracing::error!(error = %e, "model refresh failed"),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, reason = "test set-up")]
+
+    use tokio_stream::StreamExt;
+
+    use super::*;
+
+    /// Replies are not held back by Nagle's algorithm: every accepted connection has
+    /// `TCP_NODELAY` set.
+    #[tokio::test]
+    async fn accepted_connections_send_without_delay() {
+        let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let mut connections = incoming(listener);
+        let _client = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let accepted = connections.next().await.unwrap().unwrap();
+        assert!(accepted.nodelay().unwrap());
     }
 }
