@@ -1,13 +1,16 @@
 //! Criterion bench of the learned explorer's steps on a heavy sim bin of 20 mm pins (seed 1,
 //! the default gripper, the shipped model): rendering the height map, making the network's
 //! input channels, running the network through ort, and the whole explorer set-up (render,
-//! network, peaks) as planning pays for it before its first start.
+//! network, peaks) as planning pays for it before its first start; then whole plans of
+//! N = 10 grasps on the same bin by the learned explorer and by the bandit.
 #![allow(missing_docs)] // criterion's macros generate undocumented functions.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use grasp_learned::input::{input_channels, render_scene};
-use grasp_learned::{LearnedExplorer, Model};
-use grasp_planner::{Cancel, ObjectSurface, PlanRequest, catalogue, plan_with_explorer};
+use grasp_learned::{LearnedExplorer, Model, plan_learned};
+use grasp_planner::{
+    Cancel, ObjectSurface, PlanRequest, catalogue, plan_streaming, plan_with_explorer,
+};
 use grasp_sim::{Preset, SceneConfig, generate_scene};
 
 fn inference(c: &mut Criterion) {
@@ -53,6 +56,34 @@ fn inference(c: &mut Criterion) {
         &Cancel::new(),
         &mut |_| true,
     );
+    // Whole plans to N = 10 (the default request with the bin), as `grasp-bench plan` times
+    // them: the surface is built once, outside the timing.
+    let plan = PlanRequest {
+        bin: Some(sim.scene.bin.spec()),
+        ..PlanRequest::default()
+    };
+    let grasps = |found: usize| assert_eq!(found, plan.max_grasps, "N grasps on the bin");
+    group.bench_function("plan_n10_learned", |b| {
+        b.iter(|| {
+            let learned = plan_learned(
+                &surface,
+                &gripper,
+                &plan,
+                &model,
+                &Cancel::new(),
+                &mut |_| true,
+            )
+            .expect("plans");
+            grasps(learned.result.grasps.len());
+        });
+    });
+    group.bench_function("plan_n10_baseline", |b| {
+        b.iter(|| {
+            let result = plan_streaming(&surface, &gripper, &plan, &Cancel::new(), &mut |_| true)
+                .expect("plans");
+            grasps(result.grasps.len());
+        });
+    });
     group.finish();
 }
 

@@ -288,13 +288,12 @@ impl GripperGeometry {
             let Some(hull) = hull(&pts) else { continue };
             let (centre, radius) = bounding_sphere(&pts);
             let centre = pose32 * centre.cast::<f32>();
-            for i in index.within(&centre, (radius + max_m) as f32) {
-                if ignore.get(i).copied().unwrap_or(false) {
-                    continue;
+            index.for_each_within(&centre, (radius + max_m) as f32, |i| {
+                if !ignore.get(i).copied().unwrap_or(false) {
+                    let d = Real::from(hull.signed_distance(&pose32, &cloud[i]).max(0.0));
+                    best = best.min(d);
                 }
-                let d = Real::from(hull.signed_distance(&pose32, &cloud[i]).max(0.0));
-                best = best.min(d);
-            }
+            });
         }
         best
     }
@@ -425,17 +424,18 @@ fn points_inside(
     let (centre, radius) = bounding_sphere(local);
     let centre = pose * centre.cast::<f32>();
     let margin = margin_m as f32;
+    let mut inside = 0;
     obstacles
         .index
-        .within(&centre, radius as f32 + margin)
-        .into_iter()
-        .filter(|&i| {
-            !obstacles
+        .for_each_within(&centre, radius as f32 + margin, |i| {
+            let ignored = obstacles
                 .ignore
-                .is_some_and(|m| m.get(i).copied().unwrap_or(false))
-        })
-        .filter(|&i| hull.signed_distance(pose, &obstacles.cloud[i]) <= margin)
-        .count()
+                .is_some_and(|m| m.get(i).copied().unwrap_or(false));
+            if !ignored && hull.signed_distance(pose, &obstacles.cloud[i]) <= margin {
+                inside += 1;
+            }
+        });
+    inside
 }
 
 #[cfg(test)]

@@ -86,16 +86,21 @@ impl PointIndex {
     /// Indices of every point within `radius_m` of `p`, in no particular order.
     #[must_use]
     pub fn within(&self, p: &Point3<f32>, radius_m: f32) -> Vec<usize> {
+        let mut found = Vec::new();
+        self.for_each_within(p, radius_m, |i| found.push(i));
+        found
+    }
+
+    /// Calls `f` with the index of every point within `radius_m` of `p`, in the order
+    /// [`PointIndex::within`] lists them, without collecting them.
+    pub fn for_each_within(&self, p: &Point3<f32>, radius_m: f32, mut f: impl FnMut(usize)) {
         let Some(tree) = self.tree.as_ref() else {
-            return Vec::new();
+            return;
         };
         tree.query(&[p.x, p.y, p.z])
             .within::<SquaredEuclidean<f32>>(radius_m * radius_m)
             .unsorted()
-            .execute()
-            .into_iter()
-            .map(|r| r.item as usize)
-            .collect()
+            .visit(|r| f(r.item as usize));
     }
 }
 

@@ -91,24 +91,27 @@ impl LocalPart {
         // inner ones join without a query of their own (their neighbours are mostly the
         // popped point's), which keeps the KD-tree queries to under half the members.
         let expand_beyond = Self::EXPAND_BEYOND_LINK * Self::LINK_M;
-        'grow: while let Some(i) = frontier.pop_front() {
-            for j in scene.surface.index().within(&points[i], Self::LINK_M) {
-                if members.len() >= Self::MAX_POINTS {
-                    break 'grow;
-                }
-                if seen[j]
-                    || scene.on_bin[j]
-                    || normals[i].dot(&normals[j]) < cos_smooth
-                    || Real::from((points[j] - origin).norm()) > reach
-                {
-                    continue;
-                }
-                seen[j] = true;
-                members.push(j);
-                if (points[j] - points[i]).norm() > expand_beyond {
-                    frontier.push_back(j);
-                }
-            }
+        let mut full = false;
+        while !full && let Some(i) = frontier.pop_front() {
+            scene
+                .surface
+                .index()
+                .for_each_within(&points[i], Self::LINK_M, |j| {
+                    full = full || members.len() >= Self::MAX_POINTS;
+                    if full
+                        || seen[j]
+                        || scene.on_bin[j]
+                        || normals[i].dot(&normals[j]) < cos_smooth
+                        || Real::from((points[j] - origin).norm()) > reach
+                    {
+                        return;
+                    }
+                    seen[j] = true;
+                    members.push(j);
+                    if (points[j] - points[i]).norm() > expand_beyond {
+                        frontier.push_back(j);
+                    }
+                });
         }
         // Leave the buffer all false for the next call, touching only what was set.
         for &i in &members {

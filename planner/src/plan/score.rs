@@ -155,7 +155,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> S
     while let Some(i) = queue.pop() {
         sum += points[i].coords.cast::<f64>();
         count += 1;
-        for j in index.within(&points[i], ScoreWeights::SEGMENT_STEP_M) {
+        index.for_each_within(&points[i], ScoreWeights::SEGMENT_STEP_M, |j| {
             if !members[j]
                 && (points[j].coords - tcp).norm() <= ScoreWeights::SEGMENT_RADIUS_M
                 && smooth(i, j)
@@ -163,7 +163,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> S
                 members[j] = true;
                 queue.push(j);
             }
-        }
+        });
     }
     Segment {
         members,
