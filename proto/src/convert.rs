@@ -196,14 +196,14 @@ fn unpack(bytes: &[u8], scale: f32) -> Vec<Point3<f32>> {
         .collect()
 }
 
-fn pack<'a>(values: impl Iterator<Item = [f32; 3]> + 'a, len: usize) -> Vec<u8> {
+fn pack<'a>(values: impl Iterator<Item = [f32; 3]> + 'a, len: usize) -> prost::bytes::Bytes {
     let mut out = Vec::with_capacity(len * BYTES_PER_POINT);
     for v in values {
         for c in v {
             out.extend_from_slice(&c.to_le_bytes());
         }
     }
-    out
+    out.into()
 }
 
 /// Packs a cloud (metres) for the wire, normals included when it has them.
@@ -213,9 +213,9 @@ pub fn encode_cloud(cloud: &PointCloud, frame_id: &str) -> v1::PointCloud {
     v1::PointCloud {
         count: u32::try_from(n).unwrap_or(u32::MAX),
         xyz: pack(cloud.points().iter().map(|p| [p.x, p.y, p.z]), n),
-        normals: cloud
-            .normals()
-            .map_or_else(Vec::new, |ns| pack(ns.iter().map(|v| [v.x, v.y, v.z]), n)),
+        normals: cloud.normals().map_or_else(prost::bytes::Bytes::new, |ns| {
+            pack(ns.iter().map(|v| [v.x, v.y, v.z]), n)
+        }),
         frame_id: frame_id.to_owned(),
         unit: v1::LengthUnit::Metres.into(),
         viewpoint: None,
@@ -532,14 +532,14 @@ mod tests {
         check_cloud_error(&cloud_msg(&[]), 10, "cloud");
         check_cloud_error(&cloud_msg(&[[0.0, f32::NAN, 0.0]]), 10, "cloud.xyz");
         let mut ragged = good.clone();
-        ragged.xyz.pop();
+        ragged.xyz.truncate(ragged.xyz.len() - 1);
         check_cloud_error(&ragged, 10, "cloud.xyz");
         let mut miscounted = good.clone();
         miscounted.count = 3;
         check_cloud_error(&miscounted, 10, "cloud.count");
         check_cloud_error(&good, 1, "cloud.count");
         let mut short_normals = good.clone();
-        short_normals.normals = vec![0; 12];
+        short_normals.normals = vec![0; 12].into();
         check_cloud_error(&short_normals, 10, "cloud.normals");
         let mut bad_normals = good;
         bad_normals.normals = pack([[0.0, 0.0, 2.0], [0.0, 0.0, 1.0]].into_iter(), 2);

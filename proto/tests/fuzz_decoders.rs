@@ -224,10 +224,10 @@ fn pose() -> impl Strategy<Value = v1::Pose> {
 
 /// Packed little-endian floats, from `floats`, then `ragged` bytes more (a length that is
 /// not a whole number of points).
-fn packed(floats: &[f32], ragged: &[u8]) -> Vec<u8> {
+fn packed(floats: &[f32], ragged: &[u8]) -> prost::bytes::Bytes {
     let mut out: Vec<u8> = floats.iter().flat_map(|f| f.to_le_bytes()).collect();
     out.extend_from_slice(ragged);
-    out
+    out.into()
 }
 
 fn cloud() -> impl Strategy<Value = v1::PointCloud> {
@@ -260,7 +260,7 @@ fn cloud() -> impl Strategy<Value = v1::PointCloud> {
                 let n = floats.len() / 3;
                 let xyz = packed(&floats[..3 * n], &ragged);
                 let normals = match kind {
-                    0 => Vec::new(),
+                    0 => prost::bytes::Bytes::new(),
                     1 => packed(&[0.0, 0.0, 1.0].repeat(n), &[]),
                     2 => packed(&other[..(3 * n).min(other.len() / 3 * 3)], &[]),
                     _ => packed(&other, &[]),

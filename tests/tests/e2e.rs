@@ -550,16 +550,14 @@ async fn bad_inputs_get_the_right_status_and_the_server_keeps_serving() {
         },
         Bad {
             what: "NaN point",
-            request: cloud(&|c| c.xyz[4..8].copy_from_slice(&f32::NAN.to_le_bytes())),
+            request: cloud(&common::poison_second_point),
             deadline: second,
             code: Code::InvalidArgument,
             message: "cloud.xyz",
         },
         Bad {
             what: "xyz not a multiple of 12",
-            request: cloud(&|c| {
-                c.xyz.pop();
-            }),
+            request: cloud(&|c| c.xyz.truncate(c.xyz.len() - 1)),
             deadline: second,
             code: Code::InvalidArgument,
             message: "cloud.xyz",

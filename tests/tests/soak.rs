@@ -107,7 +107,7 @@ impl Requests {
         valid.time_budget_s = 0.5;
         let mut invalid = valid.clone();
         if let Some(c) = invalid.cloud.as_mut() {
-            c.xyz[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
+            common::poison_second_point(c);
         }
         let mut oversize = valid.clone();
         if let Some(c) = oversize.cloud.as_mut() {

@@ -198,6 +198,13 @@ pub fn pin_cloud() -> PointCloud {
     grasp_planner::synthetic::transformed(&pin, &down)
 }
 
+/// Makes the second point's `y` coordinate NaN, as a sensor's missing pixel left in a cloud.
+pub fn poison_second_point(cloud: &mut v1::PointCloud) {
+    let mut xyz = cloud.xyz.to_vec();
+    xyz[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
+    cloud.xyz = xyz.into();
+}
+
 /// A plan that runs until it is stopped: many more grasps and runs than exist.
 pub fn endless_plan() -> v1::PlanGraspsRequest {
     plan_request(&pin_cloud(), 1000, 1_000_000, 1)
