@@ -457,8 +457,9 @@ impl Agent {
             }
             // Capture.
             self.cycle_from.get_or_insert_with(Instant::now);
+            // Shared with the task that keeps it: a scan is megabytes.
             let cloud = match self.cameras.capture() {
-                Ok(cloud) => cloud,
+                Ok(cloud) => Arc::new(cloud),
                 Err(e) => {
                     self.status.fault("cameras");
                     break StopReason::Capture(e.to_string());
@@ -470,7 +471,7 @@ impl Agent {
             // Kept for training, off the runtime's threads (a file write and a folder
             // listing); a cloud that cannot be kept costs a sample, not the pick.
             if let Some(archive) = &self.clouds {
-                let (archive, kept) = (archive.clone(), cloud.clone());
+                let (archive, kept) = (archive.clone(), Arc::clone(&cloud));
                 match tokio::task::spawn_blocking(move || archive.keep(&kept)).await {
                     Ok(Ok(_)) => {}
                     Ok(Err(e)) => tracing::warn!(error = %e, "the cloud was not kept"),
