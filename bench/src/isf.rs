@@ -10,8 +10,10 @@
 //! gives: jittered (not gridded) sampling every ~0.5 mm of the pin's upper side and the floor
 //! around it (a partial view from above), Gaussian noise of σ = each `--noise-mm` value on
 //! every coordinate, and normals estimated from the cloud as the server estimates them (its
-//! default neighbour count, oriented to a viewpoint 0.5 m above). A run succeeds when it is usable and within 1 mm (TCP from the pin
-//! axis) and 2° (tool `y` from the pin axis) of the true grasp.
+//! default neighbour count, oriented to a viewpoint 0.5 m above). A run succeeds when it is
+//! usable and within 1 mm (TCP from the pin axis) and 2° (tool `y` from the pin axis) of the
+//! true grasp. `--floor-declared` fits ISF to what planning keeps when the request declares
+//! the floor as its bin's: the points on the bin's surfaces dropped.
 
 use std::time::Instant;
 
@@ -41,6 +43,21 @@ pub struct Args {
     /// Noise levels of `--realistic`, σ in mm, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = vec![0.0, 0.1, 0.3], requires = "realistic")]
     noise_mm: Vec<f64>,
+    /// With `--realistic`: the floor is declared, as the floor of a bin whose walls lie
+    /// outside the scan, and ISF fits what planning keeps of such a cloud: its normals
+    /// estimated over the whole scan, then the points on the bin's surfaces dropped.
+    #[arg(long, requires = "realistic")]
+    floor_declared: bool,
+}
+
+/// The bin `--floor-declared` declares: its floor the scan's (z = 0), its walls 50 mm beyond
+/// the scanned floor on every side.
+fn declared_bin() -> grasp_planner::BinSpec {
+    grasp_planner::BinSpec {
+        inner_min_m: [-0.1, -0.1, 0.0],
+        inner_max_m: [0.1, 0.1, 0.1],
+        wall_thickness_m: 0.01,
+    }
 }
 
 #[derive(Serialize)]
@@ -73,6 +90,8 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let cloud = synthetic::cylinder(PIN_RADIUS_M, 0.07, 0.0003, true);
     let object_points = cloud.len();
     let surface = ObjectSurface::new(cloud)?;
+    // Indexed before the runs are timed: the first would build the tree.
+    let _ = surface.index();
     let truth = pose_from_axes(Point3::origin(), -Vector3::z(), Vector3::x()).context("axes")?;
     let params = IsfParams::default();
     let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
@@ -149,6 +168,9 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
 #[derive(Serialize)]
 struct RealisticReport {
     noise_mm: f64,
+    /// Whether the floor was declared (`--floor-declared`): `object_points` is then what is
+    /// left without it.
+    floor_declared: bool,
     runs: usize,
     object_points: usize,
     /// Normal estimation and KD-tree build of the cloud, once.
@@ -199,15 +221,22 @@ fn run_realistic(args: &Args) -> anyhow::Result<()> {
             args.seed,
         );
         let mut rng = ChaCha8Rng::seed_from_u64(args.seed);
-        let object_points = cloud.len();
         let tn = Instant::now();
-        let surface = ObjectSurface::with_normals_estimated(
+        let mut surface = ObjectSurface::with_normals_estimated(
             cloud,
             grasp_proto::convert::DEFAULT_NORMAL_NEIGHBOURS,
             nalgebra::Point3::new(0.0, 0.0, 0.5),
             &grasp_planner::Cancel::new(),
         )?;
         let normals_ms = tn.elapsed().as_secs_f64() * 1e3;
+        if args.floor_declared
+            && let Some(kept) = grasp_planner::plan::without_bin_surfaces(&surface, &declared_bin())
+        {
+            surface = kept;
+        }
+        // Indexed before the runs are timed: the first would build the tree.
+        let _ = surface.index();
+        let object_points = surface.cloud().len();
         let (mut times, mut pose_err, mut angle_err, mut iterations) =
             (vec![], vec![], vec![], vec![]);
         let (mut usable, mut success) = (0usize, 0usize);
@@ -244,6 +273,7 @@ fn run_realistic(args: &Args) -> anyhow::Result<()> {
         }
         reports.push(RealisticReport {
             noise_mm: sigma_mm,
+            floor_declared: args.floor_declared,
             runs: args.runs,
             object_points,
             normals_ms,
@@ -271,6 +301,9 @@ fn run_realistic(args: &Args) -> anyhow::Result<()> {
 
 /// The realistic mode's table, one row per noise level.
 fn print_realistic(reports: &[RealisticReport]) {
+    if reports.iter().any(|r| r.floor_declared) {
+        println!("the floor declared: ISF fits the cloud without the bin's surfaces");
+    }
     println!(
         "{:>8} {:>6} {:>7} {:>8} {:>7} {:>7} {:>7} {:>8} {:>9} {:>6} {:>7} {:>7} {:>7} {:>7} {:>7}",
         "noise_mm",

@@ -150,8 +150,10 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
             let msg = v1::PlanGraspsRequest::decode(bytes.as_slice())?;
             let decoded = convert::decode_cloud(msg.cloud.as_ref(), usize::MAX)?;
             let surface = ObjectSurface::new(decoded.cloud)?;
+            // The tree over the whole cloud, as the floor was first defined, although a
+            // request that declares its bin is now indexed without the bin's points.
+            std::hint::black_box(surface.index());
             floor.push(ms(t.elapsed()));
-            std::hint::black_box(surface);
         }
     }
 

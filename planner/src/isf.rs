@@ -21,11 +21,14 @@ use crate::math::{Point3, Pose, Real, Rotation, Vector3, to_real, to_real_vec};
 #[derive(Debug)]
 pub struct ObjectSurface {
     cloud: PointCloud,
-    index: PointIndex,
+    /// Built on first use (see [`ObjectSurface::index`]), so that a surface cut down before
+    /// planning ([`ObjectSurface::select`]) does not pay for a tree over the whole cloud.
+    index: std::sync::OnceLock<PointIndex>,
 }
 
 impl ObjectSurface {
-    /// Indexes a cloud. It must be non-empty and carry normals.
+    /// A surface over a cloud, which must be non-empty and carry normals; its KD-tree is built
+    /// on first use.
     pub fn new(cloud: PointCloud) -> Result<Self, CloudError> {
         if cloud.is_empty() {
             return Err(CloudError::Empty);
@@ -33,13 +36,16 @@ impl ObjectSurface {
         if cloud.normals().is_none() {
             return Err(CloudError::MissingNormals);
         }
-        let index = PointIndex::build(cloud.points());
-        Ok(Self { cloud, index })
+        Ok(Self {
+            cloud,
+            index: std::sync::OnceLock::new(),
+        })
     }
 
-    /// Indexes a cloud, estimating its normals first if it has none (see
-    /// [`PointCloud::estimate_normals`]); the KD-tree is built once and serves both. `cancel`
-    /// is checked after the tree is built and during the estimation.
+    /// A surface over a cloud, estimating its normals first if it has none (see
+    /// [`PointCloud::estimate_normals`]). The estimation builds the KD-tree, which then
+    /// serves planning too; `cancel` is checked after the tree is built and during the
+    /// estimation. A cloud that has normals is not indexed here.
     pub fn with_normals_estimated(
         mut cloud: PointCloud,
         k: usize,
@@ -49,14 +55,25 @@ impl ObjectSurface {
         if cloud.is_empty() {
             return Err(CloudError::Empty);
         }
-        let index = PointIndex::build(cloud.points());
-        if let Some(why) = cancel.check() {
-            return Err(CloudError::Stopped(why));
-        }
+        let index = std::sync::OnceLock::new();
         if cloud.normals().is_none() {
-            cloud.estimate_normals_with(&index, k, viewpoint, cancel)?;
+            let built = index.get_or_init(|| PointIndex::build(cloud.points()));
+            if let Some(why) = cancel.check() {
+                return Err(CloudError::Stopped(why));
+            }
+            cloud.estimate_normals_with(built, k, viewpoint, cancel)?;
         }
         Ok(Self { cloud, index })
+    }
+
+    /// The surface over the points `indices` names (ascending, in range), in that order;
+    /// its KD-tree is built on first use. Empty when `indices` is, which no planning accepts.
+    #[must_use]
+    pub fn select(&self, indices: &[usize]) -> Self {
+        Self {
+            cloud: self.cloud.select(indices),
+            index: std::sync::OnceLock::new(),
+        }
     }
 
     /// The cloud.
@@ -65,10 +82,11 @@ impl ObjectSurface {
         &self.cloud
     }
 
-    /// The KD-tree over the cloud's points.
+    /// The KD-tree over the cloud's points, built by the first call.
     #[must_use]
     pub fn index(&self) -> &PointIndex {
-        &self.index
+        self.index
+            .get_or_init(|| PointIndex::build(self.cloud.points()))
     }
 
     fn normal(&self, i: usize) -> Vector3 {
@@ -582,7 +600,7 @@ fn correspond(
     pairs.clear();
     for &i in sample {
         let p = finger_point(gripper, i, pose, width);
-        if let Some((object, dist2)) = surface.index.nearest(&p.cast::<f32>()) {
+        if let Some((object, dist2)) = surface.index().nearest(&p.cast::<f32>()) {
             pairs.push(Pair {
                 surface: i,
                 object: object as u32,
@@ -1005,4 +1023,33 @@ fn is_antipodal(
         }
     }
     true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_surface_is_indexed_on_first_use_and_once() {
+        let plane = crate::synthetic::plane(0.01, 0.0, 0.002);
+        let surface = ObjectSurface::new(plane.clone()).unwrap();
+        assert!(surface.index.get().is_none(), "new indexed the cloud");
+        assert_eq!(surface.index().len(), plane.len());
+        assert!(std::ptr::eq(surface.index(), surface.index()));
+        let kept = surface.select(&[0, 2, 5]);
+        assert!(kept.index.get().is_none(), "select indexed the cloud");
+        assert_eq!(
+            kept.cloud().points(),
+            &[plane.points()[0], plane.points()[2], plane.points()[5]]
+        );
+        assert_eq!(kept.index().nearest(&plane.points()[5]), Some((2, 0.0)));
+        // Estimating normals needs the tree, which is kept; a cloud with normals is not indexed.
+        let cancel = crate::cancel::Cancel::new();
+        let viewpoint = nalgebra::Point3::new(0.0, 0.0, 1.0);
+        let bare = PointCloud::new(plane.points().to_vec()).unwrap();
+        let estimated = ObjectSurface::with_normals_estimated(bare, 8, viewpoint, &cancel).unwrap();
+        assert!(estimated.index.get().is_some());
+        let given = ObjectSurface::with_normals_estimated(plane, 8, viewpoint, &cancel).unwrap();
+        assert!(given.index.get().is_none());
+    }
 }

@@ -20,16 +20,23 @@ fn pin_at(x: Real, y: Real, length_m: Real) -> PointCloud {
 }
 
 fn floor() -> PointCloud {
-    let mut f = synthetic::plane(0.15, 0.0, 0.002);
+    floor_sampled(0.002, 0.0)
+}
+
+/// The bin's floor sampled every `spacing_m`, `raised_m` above the bin's floor.
+fn floor_sampled(spacing_m: Real, raised_m: Real) -> PointCloud {
+    let f = synthetic::plane(0.15, raised_m, spacing_m);
     let keep: Vec<usize> = (0..f.len())
         .filter(|&i| f.points()[i].y.abs() <= 0.10)
         .collect();
-    f = f.select(&keep);
-    f
+    f.select(&keep)
 }
 
 fn scene(parts: &[PointCloud]) -> ObjectSurface {
-    let mut cloud = floor();
+    scene_on(floor(), parts)
+}
+
+fn scene_on(mut cloud: PointCloud, parts: &[PointCloud]) -> ObjectSurface {
     for p in parts {
         cloud.extend(p);
     }
@@ -489,6 +496,28 @@ fn lr_mate_forward_kinematics_matches_published_dimensions() {
     }
     // Out of reach: 1.5 m away.
     assert!(robot.inverse(&top_down([1.5, 0.0, 0.1], 0.0)).is_empty());
+}
+
+/// The declared bin's floor is checked exactly, never fitted to: the same pins on a floor
+/// sampled four times as densely and a millimetre higher (still on the bin's surface) plan
+/// the same grasps.
+#[test]
+fn the_declared_bins_surfaces_play_no_part_in_planning() {
+    let pins = [pin_at(0.0, 0.0, 0.08), pin_at(0.06, 0.02, 0.06)];
+    let g = catalogue::builtin("default").unwrap();
+    let r = many_runs(40);
+    let sparse = plan(&scene(&pins), &g, &r).unwrap();
+    let dense = plan(&scene_on(floor_sampled(0.001, 0.001), &pins), &g, &r).unwrap();
+    assert!(!sparse.grasps.is_empty(), "{:?}", sparse.stats);
+    assert_eq!(sparse.grasps, dense.grasps);
+    // Without a declared bin the floor is part of the scene, and the plan sees it.
+    let open = PlanRequest { bin: None, ..r };
+    assert_ne!(
+        plan(&scene(&pins), &g, &open).unwrap().grasps,
+        plan(&scene_on(floor_sampled(0.001, 0.001), &pins), &g, &open)
+            .unwrap()
+            .grasps,
+    );
 }
 
 #[test]

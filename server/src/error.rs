@@ -55,7 +55,7 @@ pub enum ServiceError {
     /// deadline passed.
     #[error("{}", match .0 {
         grasp_planner::Stopped::Cancelled => "the call was cancelled while its cloud was prepared",
-        grasp_planner::Stopped::DeadlineExceeded => "the deadline passed while the cloud was prepared (decode, normals, KD-tree)",
+        grasp_planner::Stopped::DeadlineExceeded => "the deadline passed while the cloud was prepared (decode, normal estimation)",
     })]
     Stopped(grasp_planner::Stopped),
     /// The server is shutting down.

@@ -51,7 +51,7 @@ pub struct Metrics {
     handling_seconds: Family<RpcLabels, Histogram>,
     /// Points per planning request.
     pub request_points: Histogram,
-    /// Decode + normals + KD-tree time per planning request, seconds.
+    /// Decode (+ normal estimation) time per planning request, seconds.
     pub prepare_seconds: Histogram,
     /// ISF runs over all plans.
     pub isf_runs: Counter,
@@ -108,7 +108,7 @@ impl Metrics {
         let prepare_seconds = Histogram::new(exponential_buckets(0.000_5, 2.0, 14));
         registry.register(
             "grasp_prepare_seconds",
-            "Time to decode a request's cloud and build its KD-tree (and normals if missing)",
+            "Time to decode a request's cloud (and estimate its normals if missing); the planner indexes the points off the declared bin within planning",
             prepare_seconds.clone(),
         );
         let isf_runs = Counter::default();

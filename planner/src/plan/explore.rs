@@ -32,25 +32,33 @@ use super::{Grasp, PlanError, PlanRequest};
 
 /// The prepared scene every explorer and the evaluation share.
 pub struct Scene<'a> {
-    /// The cloud and its KD-tree.
+    /// The cloud and its KD-tree, without the declared bin's own surfaces (see
+    /// [`without_bin_surfaces`]).
     pub surface: &'a ObjectSurface,
     /// The gripper.
     pub gripper: &'a Gripper,
     /// The request (validated).
     pub request: &'a PlanRequest,
-    /// Cloud indices inside the region of interest and off the declared bin's surfaces,
+    /// Indices into `surface`'s cloud of the points inside the region of interest,
     /// ascending; never empty.
     pub region: Vec<usize>,
-    /// Per cloud point, whether it lies on the declared bin's surfaces.
-    pub on_bin: Vec<bool>,
     /// When planning must end: the earlier of the time budget's end and the caller's
     /// deadline. An explorer stops proposing once it has passed (see [`Scene::out_of_time`]).
     pub stop_at: Option<Instant>,
 }
 
 impl<'a> Scene<'a> {
-    /// Drops the declared bin's own surfaces (nothing to grasp there, and the bin is checked
-    /// exactly as boxes rather than as noisy points) and cuts the region of interest.
+    /// The surface without the points on the declared bin's floor and walls, or `None` when
+    /// no bin is declared or no point lies on it. There is nothing to grasp on the bin, the
+    /// bin is checked exactly as boxes rather than as noisy points, and ISF must not fit a
+    /// finger to its floor; in a bin scan these points are most of the cloud, so the scene's
+    /// KD-tree is built over the rest alone.
+    pub(super) fn off_bin(surface: &ObjectSurface, request: &PlanRequest) -> Option<ObjectSurface> {
+        without_bin_surfaces(surface, request.bin.as_ref()?)
+    }
+
+    /// Cuts the region of interest from `surface` (the bin's surfaces already dropped: see
+    /// [`Scene::off_bin`]) and builds its KD-tree.
     pub(super) fn prepare(
         surface: &'a ObjectSurface,
         gripper: &'a Gripper,
@@ -58,28 +66,24 @@ impl<'a> Scene<'a> {
         stop_at: Option<Instant>,
     ) -> Result<Self, PlanError> {
         let points = surface.cloud().points();
-        let on_bin: Vec<bool> = match &request.bin {
-            Some(b) => points.iter().map(|p| near_bin_surface(b, p)).collect(),
-            None => vec![false; points.len()],
-        };
         let region: Vec<usize> = (0..points.len())
             .filter(|&i| {
-                !on_bin[i]
-                    && request
-                        .region
-                        .as_ref()
-                        .is_none_or(|r| r.contains(&points[i]))
+                request
+                    .region
+                    .as_ref()
+                    .is_none_or(|r| r.contains(&points[i]))
             })
             .collect();
         if region.is_empty() {
             return Err(PlanError::EmptyRegion);
         }
+        // Built here, once, rather than by whichever parallel run needs it first.
+        let _ = surface.index();
         Ok(Self {
             surface,
             gripper,
             request,
             region,
-            on_bin,
             stop_at,
         })
     }
@@ -89,6 +93,18 @@ impl<'a> Scene<'a> {
     pub fn out_of_time(&self) -> bool {
         self.stop_at.is_some_and(|t| Instant::now() >= t)
     }
+}
+
+/// `surface` without its points within 4 mm of `bin`'s floor or walls (inside the bin): what
+/// planning fits to and checks as cloud points when the request declares that bin. `None`
+/// when no point lies there.
+#[must_use]
+pub fn without_bin_surfaces(surface: &ObjectSurface, bin: &BinSpec) -> Option<ObjectSurface> {
+    let points = surface.cloud().points();
+    let keep: Vec<usize> = (0..points.len())
+        .filter(|&i| !near_bin_surface(bin, &points[i]))
+        .collect();
+    (keep.len() < points.len()).then(|| surface.select(&keep))
 }
 
 /// Points within 4 mm of the declared bin's floor or walls (inside the bin).

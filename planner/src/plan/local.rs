@@ -100,7 +100,6 @@ impl LocalPart {
                     full = full || members.len() >= Self::MAX_POINTS;
                     if full
                         || seen[j]
-                        || scene.on_bin[j]
                         || normals[i].dot(&normals[j]) < cos_smooth
                         || Real::from((points[j] - origin).norm()) > reach
                     {

@@ -9,7 +9,7 @@
 //!
 //! The loop, in [`plan_with_explorer`], reads as the method:
 //! 1. **Prepare** ([`Scene`]): drop the declared bin's own surfaces, cut the region of
-//!    interest.
+//!    interest, index what is left.
 //! 2. **Propose** a batch of ISF starts: the [`Explorer`] seam. [`Bandit`] is the paper's
 //!    baseline (k-means arms, lower confidence bound over the regret); a learned proposer
 //!    implements the same trait in a sibling crate.
@@ -39,7 +39,7 @@ use crate::math::{Pose, Real, Vector3};
 
 pub use explore::{
     Bandit, Explorer, Feedback, LEARNED_EXPLORER, Outcome, Proposal, Regret, Scene,
-    over_known_grasp, start_at, start_near,
+    over_known_grasp, start_at, start_near, without_bin_surfaces,
 };
 pub use request::{
     ApproachConstraint, DEFAULT_BATCH_SIZE, DEFAULT_CLEARANCE_M, MAX_BATCH_SIZE, MAX_CLEARANCE_M,
@@ -221,7 +221,13 @@ pub fn plan_with_explorer<E: Explorer>(
     .flatten()
     .min();
     // Prepare.
-    let scene = Scene::prepare(surface, gripper, request, stop_at)?;
+    let off_bin = Scene::off_bin(surface, request);
+    let scene = Scene::prepare(
+        off_bin.as_ref().unwrap_or(surface),
+        gripper,
+        request,
+        stop_at,
+    )?;
     let mut explorer = explorer(&scene);
     let evaluator = Evaluator::new(&scene)?;
     let mut stats = PlanStats {

@@ -93,7 +93,7 @@ pub(super) fn score(
 ) -> ScoreParts {
     let pose = fit.scene_from_tool;
     let approach = pose.rotation * scene.gripper.approach_axis();
-    let segment = local_segment(scene.surface, fit, &scene.on_bin);
+    let segment = local_segment(scene.surface, fit);
     let tcp = Point3::from(pose.translation.vector);
     let centring = segment.centroid.map_or(0.0, |c| {
         let d = c - tcp;
@@ -122,16 +122,15 @@ pub(super) fn score(
 }
 
 struct Segment {
-    /// Per cloud point, whether it belongs to the segment or the declared bin: what the
-    /// clearance does not count.
+    /// Per cloud point, whether it belongs to the segment: what the clearance does not count.
     members: Vec<bool>,
     centroid: Option<Point3>,
 }
 
 /// The local part: cloud points connected to the points between the fingers over a smooth
-/// surface (see the `SEGMENT_*` constants of [`ScoreWeights`]), without the declared bin's
-/// surfaces.
-fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> Segment {
+/// surface (see the `SEGMENT_*` constants of [`ScoreWeights`]); the scene's surface holds no
+/// point of the declared bin.
+fn local_segment(surface: &ObjectSurface, fit: &IsfResult) -> Segment {
     /// Seed points lie within half the contact width plus this of the TCP, metres.
     const SEED_MARGIN_M: f32 = 0.001;
     let min_cos = ScoreWeights::SEGMENT_MAX_TURN_DEG.to_radians().cos();
@@ -140,14 +139,11 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult, on_bin: &[bool]) -> S
     let smooth = |i: usize, j: usize| normals.is_none_or(|n| n[i].dot(&n[j]) >= min_cos);
     let index = surface.index();
     let tcp = fit.scene_from_tool.translation.vector.cast::<f32>();
-    // Bin points start out marked: never part of a segment, and never a neighbour either
-    // (the bin is checked exactly).
-    let mut members = on_bin.to_vec();
+    let mut members = vec![false; points.len()];
     let mut queue: Vec<usize> = index.within(
         &nalgebra::Point3::from(tcp),
         0.5 * fit.contact_width_m as f32 + SEED_MARGIN_M,
     );
-    queue.retain(|&i| !on_bin[i]);
     for &i in &queue {
         members[i] = true;
     }
