@@ -140,8 +140,6 @@ pub struct Obstacles<'a> {
     pub cloud: &'a [nalgebra::Point3<f32>],
     /// Their KD-tree.
     pub index: &'a PointIndex,
-    /// Points not to count (e.g. the declared bin's own surfaces, checked exactly instead).
-    pub ignore: Option<&'a [bool]>,
     /// The bin.
     pub bin: Option<&'a BinSpec>,
     /// Clearance the gripper must keep from the bin's walls and floor, metres (the bin is
@@ -412,7 +410,7 @@ fn bounding_sphere(points: &[Point3]) -> (Point3, Real) {
     (centre, radius)
 }
 
-/// Cloud points (not ignored) inside `hull` with its faces pushed out by `margin_m` (a
+/// Cloud points inside `hull` with its faces pushed out by `margin_m` (a
 /// little more than the margin off its edges and corners).
 fn points_inside(
     hull: &Solid,
@@ -428,10 +426,7 @@ fn points_inside(
     obstacles
         .index
         .for_each_within(&centre, radius as f32 + margin, |i| {
-            let ignored = obstacles
-                .ignore
-                .is_some_and(|m| m.get(i).copied().unwrap_or(false));
-            if !ignored && hull.signed_distance(pose, &obstacles.cloud[i]) <= margin {
+            if hull.signed_distance(pose, &obstacles.cloud[i]) <= margin {
                 inside += 1;
             }
         });

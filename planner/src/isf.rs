@@ -597,10 +597,11 @@ fn correspond(
     width: Real,
     pairs: &mut Vec<Pair>,
 ) {
+    let index = surface.index();
     pairs.clear();
     for &i in sample {
         let p = finger_point(gripper, i, pose, width);
-        if let Some((object, dist2)) = surface.index().nearest(&p.cast::<f32>()) {
+        if let Some((object, dist2)) = index.nearest(&p.cast::<f32>()) {
             pairs.push(Pair {
                 surface: i,
                 object: object as u32,

@@ -128,7 +128,6 @@ fn obstacles(surface: &ObjectSurface, clearance_m: Real, error: ExecutionError) 
     Obstacles {
         cloud: surface.cloud().points(),
         index: surface.index(),
-        ignore: None,
         bin: None,
         bin_margin_m: clearance_m,
         max_points: 3,
@@ -198,12 +197,11 @@ fn a_grasp_planned_with_an_execution_error_stays_clear_under_it() {
     assert!(!result.grasps.is_empty(), "{:?}", result.stats);
     let geometry = GripperGeometry::new(&g);
     // Only the box: the floor is the declared bin's, checked as a box.
-    let on_floor: Vec<bool> = surface
-        .cloud()
-        .points()
-        .iter()
-        .map(|p| p.z < 0.001)
+    let points = surface.cloud().points();
+    let off_floor: Vec<usize> = (0..points.len())
+        .filter(|&i| points[i].z >= 0.001)
         .collect();
+    let box_only = surface.select(&off_floor);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
     let mut checked = 0;
     for grasp in &result.grasps {
@@ -217,9 +215,8 @@ fn a_grasp_planned_with_an_execution_error_stays_clear_under_it() {
                 pregrasp_offset_m: request.pregrasp_offset_m,
             };
             let obstacles = Obstacles {
-                ignore: Some(&on_floor),
                 bin: request.bin.as_ref(),
-                ..obstacles(&surface, 0.0, ExecutionError::default())
+                ..obstacles(&box_only, 0.0, ExecutionError::default())
             };
             assert_eq!(geometry.check_pick(&pick, &obstacles), Ok(()), "{grasp:?}");
             checked += 1;

@@ -150,7 +150,6 @@ fn obstacles(s: &ObjectSurface) -> Obstacles<'_> {
     Obstacles {
         cloud: s.cloud().points(),
         index: s.index(),
-        ignore: None,
         bin: None,
         bin_margin_m: 0.0,
         max_points: 3,

@@ -224,7 +224,6 @@ impl<'s, 'a> Evaluator<'s, 'a> {
         let obstacles = Obstacles {
             cloud: self.scene.surface.cloud().points(),
             index: self.scene.surface.index(),
-            ignore: None,
             bin: r.bin.as_ref(),
             bin_margin_m: r.clearance_m,
             max_points: Gates::MAX_POINTS_IN_COLLISION,

@@ -48,17 +48,8 @@ pub struct Scene<'a> {
 }
 
 impl<'a> Scene<'a> {
-    /// The surface without the points on the declared bin's floor and walls, or `None` when
-    /// no bin is declared or no point lies on it. There is nothing to grasp on the bin, the
-    /// bin is checked exactly as boxes rather than as noisy points, and ISF must not fit a
-    /// finger to its floor; in a bin scan these points are most of the cloud, so the scene's
-    /// KD-tree is built over the rest alone.
-    pub(super) fn off_bin(surface: &ObjectSurface, request: &PlanRequest) -> Option<ObjectSurface> {
-        without_bin_surfaces(surface, request.bin.as_ref()?)
-    }
-
     /// Cuts the region of interest from `surface` (the bin's surfaces already dropped: see
-    /// [`Scene::off_bin`]) and builds its KD-tree.
+    /// [`without_bin_surfaces`]) and builds its KD-tree.
     pub(super) fn prepare(
         surface: &'a ObjectSurface,
         gripper: &'a Gripper,
@@ -97,7 +88,9 @@ impl<'a> Scene<'a> {
 
 /// `surface` without its points within 4 mm of `bin`'s floor or walls (inside the bin): what
 /// planning fits to and checks as cloud points when the request declares that bin. `None`
-/// when no point lies there.
+/// when no point lies there. There is nothing to grasp on the bin, the bin is checked exactly
+/// as boxes rather than as noisy points, and ISF must not fit a finger to its floor; in a bin
+/// scan these points are most of the cloud, so the scene's KD-tree is built over the rest.
 #[must_use]
 pub fn without_bin_surfaces(surface: &ObjectSurface, bin: &BinSpec) -> Option<ObjectSurface> {
     let points = surface.cloud().points();

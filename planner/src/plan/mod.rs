@@ -221,7 +221,10 @@ pub fn plan_with_explorer<E: Explorer>(
     .flatten()
     .min();
     // Prepare.
-    let off_bin = Scene::off_bin(surface, request);
+    let off_bin = request
+        .bin
+        .as_ref()
+        .and_then(|bin| without_bin_surfaces(surface, bin));
     let scene = Scene::prepare(
         off_bin.as_ref().unwrap_or(surface),
         gripper,
