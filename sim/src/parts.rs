@@ -19,6 +19,11 @@ use crate::mesh::{Mesh, MeshError};
 const STEEL: f64 = 7850.0;
 const ALUMINIUM: f64 = 2700.0;
 const NYLON: f64 = 1150.0;
+const CERAMIC: f64 = 2400.0;
+/// A filled drinks bottle, taken as solid.
+const WATER: f64 = 1000.0;
+/// A carton of light goods, taken as solid.
+const CARTON: f64 = 400.0;
 
 /// Segments around a round section.
 const ROUND_SEGMENTS: usize = 24;
@@ -134,8 +139,10 @@ struct Template {
     build: fn(&mut Dims<'_, rand_chacha::ChaCha8Rng>) -> Pieces,
 }
 
-/// The library's templates: 29 parts in 12 categories. Pins, tubes, bushings, links and nuts
-/// include sizes the default curved-groove gripper (8–12 mm radius, 10–30 mm width) can hold.
+/// The library's templates: 33 parts in 16 categories. Pins, tubes, bushings, links and nuts
+/// include sizes the default curved-groove gripper (8–12 mm radius, 10–30 mm width) can hold;
+/// the last four are everyday objects scaled to a wide jaw (40–66 mm across): a mug, a
+/// bottle, a carton that lies flat and a toy car.
 const TEMPLATES: &[Template] = &[
     Template {
         name: "pin_d16",
@@ -310,6 +317,30 @@ const TEMPLATES: &[Template] = &[
         category: "ball",
         density: NYLON,
         build: ball,
+    },
+    Template {
+        name: "mug_d60",
+        category: "mug",
+        density: CERAMIC,
+        build: mug,
+    },
+    Template {
+        name: "bottle_d44",
+        category: "bottle",
+        density: WATER,
+        build: bottle,
+    },
+    Template {
+        name: "carton_66x45x25",
+        category: "carton",
+        density: CARTON,
+        build: |d| block(d, [0.066, 0.045, 0.025]),
+    },
+    Template {
+        name: "toy_car",
+        category: "toy",
+        density: NYLON,
+        build: toy_car,
     },
 ];
 
@@ -704,6 +735,80 @@ fn ball<R: Rng>(d: &mut Dims<'_, R>) -> Pieces {
     vec![pts]
 }
 
+/// A mug: a round wall on a base, open at the top, and a handle of three bars on one side.
+fn mug<R: Rng>(d: &mut Dims<'_, R>) -> Pieces {
+    let ro = d.draw("outer_radius_m", 0.030, 0.05);
+    let wall = d.draw("wall_m", 0.004, 0.1);
+    let h = d.draw("height_m", 0.065, 0.1);
+    let base = d.draw("base_m", 0.006, 0.1);
+    let reach = d.draw("handle_reach_m", 0.020, 0.1);
+    let bar = 0.007;
+    let (z0, z1) = (-h / 2.0, h / 2.0);
+    let mut pieces = annulus(ro - wall, ro, z0 + base, z1, 16);
+    pieces.push(prism(ro, z0, z0 + base, ROUND_SEGMENTS, 0.0));
+    // The bars start inside the wall so that the handle joins it.
+    let (x_in, x_out) = (ro - wall / 2.0, ro + reach);
+    let span = h * 0.7;
+    for z in [span / 2.0 - bar / 2.0, -span / 2.0 + bar / 2.0] {
+        pieces.push(cuboid(
+            [f32::midpoint(x_in, x_out), 0.0, z],
+            [x_out - x_in, bar, bar],
+        ));
+    }
+    pieces.push(cuboid([x_out - bar / 2.0, 0.0, 0.0], [bar, bar, span]));
+    pieces
+}
+
+/// A bottle: a round body, a conical shoulder and a neck, along z.
+fn bottle<R: Rng>(d: &mut Dims<'_, R>) -> Pieces {
+    let rb = d.draw("body_radius_m", 0.022, 0.05);
+    let lb = d.draw("body_length_m", 0.100, 0.1);
+    let rn = d.draw("neck_radius_m", 0.011, 0.05);
+    let ls = d.draw("shoulder_length_m", 0.020, 0.1);
+    let ln = d.draw("neck_length_m", 0.022, 0.1);
+    let z0 = -(lb + ls + ln) / 2.0;
+    let (z1, z2, z3) = (z0 + lb, z0 + lb + ls, z0 + lb + ls + ln);
+    let mut shoulder = ring(rb, z1);
+    shoulder.extend(ring(rn, z2));
+    vec![
+        prism(rb, z0, z1, ROUND_SEGMENTS, 0.0),
+        shoulder,
+        prism(rn, z2, z3, ROUND_SEGMENTS, 0.0),
+    ]
+}
+
+/// A toy car: a body, a cabin on it, and four wheels on axles across it (along y).
+fn toy_car<R: Rng>(d: &mut Dims<'_, R>) -> Pieces {
+    let (l, w, h) = (
+        d.draw("body_length_m", 0.060, 0.1),
+        d.draw("body_width_m", 0.030, 0.1),
+        d.draw("body_height_m", 0.014, 0.1),
+    );
+    let cabin = [
+        d.draw("cabin_length_m", 0.030, 0.1),
+        w * 0.85,
+        d.draw("cabin_height_m", 0.012, 0.1),
+    ];
+    let r = d.draw("wheel_radius_m", 0.008, 0.1);
+    let tread = 0.006;
+    let mut pieces = vec![
+        cuboid([0.0, 0.0, 0.0], [l, w, h]),
+        cuboid([-l * 0.05, 0.0, h / 2.0 + cabin[2] / 2.0], cabin),
+    ];
+    // Wheel centres at the body's underside, a wheel's radius in from each end.
+    for x in [-l / 2.0 + r * 1.3, l / 2.0 - r * 1.3] {
+        for side in [-1.0, 1.0] {
+            let y0 = side * w / 2.0;
+            let wheel = prism(r, 0.0, side * tread, ROUND_SEGMENTS, 0.0)
+                .into_iter()
+                .map(|p| Point3::new(x + p.x, y0 + p.z, -h / 2.0 + p.y))
+                .collect();
+            pieces.push(wheel);
+        }
+    }
+    pieces
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -729,6 +834,22 @@ mod tests {
                 "{name}: mesh must be wound outward"
             );
             assert!(!part.dimensions_m.is_empty());
+        }
+    }
+
+    #[test]
+    fn the_everyday_objects_are_sized_for_a_wide_jaw() {
+        // Each fits an 85 mm-class jaw some way, and each is larger than the default jaw's
+        // 30 mm stroke in its longest direction.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for name in ["mug_d60", "bottle_d44", "carton_66x45x25", "toy_car"] {
+            for _ in 0..4 {
+                let (narrowest, widest) = generate(name, &mut rng).unwrap().width_range_m();
+                assert!(
+                    (0.020..=0.070).contains(&narrowest) && widest > 0.060,
+                    "{name}: widths {narrowest}..{widest} m"
+                );
+            }
         }
     }
 
