@@ -24,6 +24,19 @@ fn part_to_wall_m(sim: &SimScene) -> f64 {
 /// bin-wall tests cover that case.
 const AWAY_FROM_WALL_M: f64 = 0.060;
 
+/// Whether `grasp` lifts its part in the sim's physics.
+fn lifts(sim: &SimScene, gripper: &grasp_planner::Gripper, grasp: &grasp_planner::Grasp) -> bool {
+    lift_test(
+        &sim.scene,
+        gripper,
+        &grasp.scene_from_tool,
+        grasp.width_m,
+        &LiftParams::default(),
+    )
+    .unwrap()
+    .success
+}
+
 fn seeds() -> std::ops::RangeInclusive<u64> {
     if std::env::var_os("GRASP_SIM_LONG").is_some() {
         1..=10
@@ -64,17 +77,7 @@ fn a_single_pin_in_the_bin_yields_distinct_lifting_grasps() {
         }
         let top = &result.grasps[0];
         tried += 1;
-        lifted += usize::from(
-            lift_test(
-                &sim.scene,
-                &gripper,
-                &top.scene_from_tool,
-                top.width_m,
-                &LiftParams::default(),
-            )
-            .unwrap()
-            .success,
-        );
+        lifted += usize::from(lifts(&sim, &gripper, top));
     }
     assert!(tried >= 1, "no scene with the pin away from the walls");
     assert!(
@@ -192,5 +195,45 @@ fn a_single_rod_in_the_bin_yields_ten_distinct_reachable_grasps() {
     assert!(
         tested >= 2,
         "only {tested} scenes with the rod away from the walls"
+    );
+}
+
+#[test]
+fn the_wide_jaw_lifts_cartons_and_grips_one_lying_flat_by_its_sides() {
+    // A 66 × 45 × 25 mm carton alone in the bin, the 85 mm-class jaw straight down. A carton
+    // lying flat can only be gripped across its 45 or 66 mm sides; one on its side may be
+    // gripped across its 25 mm too. Walls do not matter here: the carton leaves room.
+    let gripper = catalogue::builtin("wide85").unwrap();
+    let (mut found, mut lifted, mut flat) = (0, 0, 0);
+    let seeds = 1..=4;
+    for seed in seeds.clone() {
+        let sim = single_part_scene("carton_66x45x25", seed);
+        let up = sim.scene.parts[0].pose().rotation * nalgebra::Vector3::z();
+        let surface = ObjectSurface::new(sim.cloud.clone()).unwrap();
+        let result = plan(&surface, &gripper, &request_for(&sim.scene.bin, 10, seed)).unwrap();
+        let Some(top) = result.grasps.first() else {
+            continue;
+        };
+        found += 1;
+        if up.z.abs() > 30f64.to_radians().cos() {
+            flat += 1;
+            assert!(
+                top.width_m > 0.035,
+                "seed {seed}: the carton lies flat and the top grasp closes at {:.1} mm",
+                top.width_m * 1e3
+            );
+        }
+        lifted += usize::from(lifts(&sim, &gripper, top));
+    }
+    // A carton on its side, 25 mm across and 49 mm from a wall (seed 2), gets no grasp yet.
+    let scenes = seeds.count();
+    assert!(
+        found * 4 >= scenes * 3,
+        "grasps in {found} of {scenes} scenes"
+    );
+    assert!(flat >= 1, "no scene with the carton lying flat");
+    assert!(
+        lifted * 4 >= found * 3,
+        "the top grasp lifted the carton in {lifted} of {found} scenes"
     );
 }
