@@ -2,7 +2,7 @@
 //! gripper, part set and preset asked for, the planner beside the naive top-down baseline.
 
 use grasp_bench::clear::{ClearReport, ClearSettings, Picker, clear_bin};
-use grasp_bench::planning::{load_gripper, preset_from_name};
+use grasp_bench::planning::{load_gripper, part_set, preset_from_name};
 use serde::Serialize;
 
 /// Arguments of `grasp-bench clear`.
@@ -14,8 +14,9 @@ pub struct Args {
     /// Grippers: built-in names or gripper TOML files, comma-separated.
     #[arg(long, value_delimiter = ',', default_values_t = grasp_planner::catalogue::BUILTIN_NAMES.map(String::from))]
     grippers: Vec<String>,
-    /// Part sets the bins are filled from, comma-separated: a library part's name, or `all`
-    /// for the whole library.
+    /// Part sets the bins are filled from, comma-separated. A set is `all` (the whole
+    /// library), `everyday` (its everyday objects: a mug, a bottle, a carton and a toy car),
+    /// or library part names joined by `+`, e.g. `pin_d20+tube_d20`.
     #[arg(long, value_delimiter = ',', default_values_t = ["pin_d20".to_owned(), "all".to_owned()])]
     part_sets: Vec<String>,
     /// Presets, comma-separated.
@@ -94,14 +95,11 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
         .iter()
         .map(|p| preset_from_name(p))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let known = grasp_sim::parts::template_names();
-    for set in &args.part_sets {
-        anyhow::ensure!(
-            set == "all" || known.contains(&set.as_str()),
-            "unknown part set {set:?} in --part-sets: `all` or one of {}",
-            known.join(", ")
-        );
-    }
+    let part_sets = args
+        .part_sets
+        .iter()
+        .map(|set| Ok((set, part_set(set)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let pickers: &[Picker] = if args.no_naive {
         &[Picker::Planner]
     } else {
@@ -110,12 +108,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let (mut summaries, mut bins) = (Vec::new(), Vec::new());
     for name in &args.grippers {
         let gripper = load_gripper(name)?;
-        for set in &args.part_sets {
-            let parts: Vec<String> = if set == "all" {
-                Vec::new()
-            } else {
-                vec![set.clone()]
-            };
+        for (set, parts) in &part_sets {
             for &preset in &presets {
                 let mut rows = Vec::new();
                 for seed in args.first_seed..args.first_seed + args.seeds {
@@ -124,7 +117,7 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
                             picker,
                             preset,
                             seed,
-                            &parts,
+                            parts,
                             &gripper,
                             &settings,
                             &mut |line| {

@@ -33,8 +33,9 @@ pub struct Args {
     /// Print each scenario as well as the summaries.
     #[arg(long)]
     scenarios: bool,
-    /// Library parts the bins are filled from, comma-separated, or `all` for the whole
-    /// library. The default is the part the default gripper is shaped for.
+    /// Library parts the bins are filled from, comma-separated (`everyday` stands for the
+    /// library's everyday objects), or `all` for the whole library. The default is the part
+    /// the default gripper is shaped for.
     #[arg(long, value_delimiter = ',', default_values_t = default_parts())]
     parts: Vec<String>,
     /// The gripper: a built-in name or a gripper TOML file.
@@ -99,15 +100,12 @@ pub fn run(args: &Args) -> anyhow::Result<()> {
     let parts: Vec<String> = if args.parts.iter().any(|p| p == "all") {
         Vec::new()
     } else {
-        args.parts.clone()
+        let mut parts = Vec::new();
+        for set in &args.parts {
+            parts.extend(grasp_bench::planning::part_set(set)?);
+        }
+        parts
     };
-    for name in &parts {
-        anyhow::ensure!(
-            grasp_sim::parts::template_names().contains(&name.as_str()),
-            "unknown part {name:?} in --parts; known parts: {}",
-            grasp_sim::parts::template_names().join(", ")
-        );
-    }
     let lifts = if args.no_lift {
         Lifts::None
     } else if args.lift_all {

@@ -113,6 +113,33 @@ pub fn default_parts() -> Vec<String> {
     DEFAULT_PARTS.iter().map(|s| (*s).to_owned()).collect()
 }
 
+/// The library parts a part set names, as [`scene_config`] takes them: `all` (the whole
+/// library, an empty list), `everyday` (the sim's everyday objects,
+/// [`grasp_sim::parts::EVERYDAY_OBJECTS`]), or library part names joined by `+`.
+pub fn part_set(set: &str) -> anyhow::Result<Vec<String>> {
+    match set {
+        "all" => Ok(Vec::new()),
+        "everyday" => Ok(grasp_sim::parts::EVERYDAY_OBJECTS
+            .iter()
+            .map(|s| (*s).to_owned())
+            .collect()),
+        _ => {
+            let known = grasp_sim::parts::template_names();
+            set.split('+')
+                .map(|name| {
+                    anyhow::ensure!(
+                        known.contains(&name),
+                        "unknown part {name:?} in part set {set:?}: `all`, `everyday`, or parts \
+                         joined by `+` from {}",
+                        known.join(", ")
+                    );
+                    Ok(name.to_owned())
+                })
+                .collect()
+        }
+    }
+}
+
 /// The scene configuration for `preset`/`seed` with parts drawn from `parts` (library template
 /// names; empty = the whole library).
 #[must_use]
@@ -284,6 +311,24 @@ fn ms(t: Instant) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_part_set_is_all_everyday_or_parts_joined_by_plus() {
+        assert!(part_set("all").unwrap().is_empty());
+        assert_eq!(
+            part_set("everyday").unwrap(),
+            grasp_sim::parts::EVERYDAY_OBJECTS.map(String::from)
+        );
+        assert_eq!(
+            part_set("pin_d20+tube_d20").unwrap(),
+            ["pin_d20", "tube_d20"].map(String::from)
+        );
+        let err = part_set("pin_d20+sprocket").unwrap_err().to_string();
+        assert!(
+            err.contains("\"sprocket\"") && err.contains("everyday"),
+            "{err}"
+        );
+    }
 
     #[test]
     fn the_benchmarks_cell_is_the_valid_example_cell() {

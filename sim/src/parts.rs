@@ -344,6 +344,9 @@ const TEMPLATES: &[Template] = &[
     },
 ];
 
+/// The library's everyday objects, scaled to a wide jaw: the last four templates.
+pub const EVERYDAY_OBJECTS: [&str; 4] = ["mug_d60", "bottle_d44", "carton_66x45x25", "toy_car"];
+
 /// Names of the library's templates, in library order.
 #[must_use]
 pub fn template_names() -> Vec<&'static str> {
@@ -817,6 +820,11 @@ mod tests {
     #[test]
     fn every_template_makes_a_solid_part() {
         assert!(TEMPLATES.len() >= 25);
+        assert!(
+            EVERYDAY_OBJECTS
+                .iter()
+                .all(|name| template_names().contains(name))
+        );
         let categories: std::collections::BTreeSet<_> =
             TEMPLATES.iter().map(|t| t.category).collect();
         assert!(categories.len() >= 8, "{categories:?}");
@@ -842,7 +850,7 @@ mod tests {
         // Each fits an 85 mm-class jaw some way, and each is larger than the default jaw's
         // 30 mm stroke in its longest direction.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
-        for name in ["mug_d60", "bottle_d44", "carton_66x45x25", "toy_car"] {
+        for name in EVERYDAY_OBJECTS {
             for _ in 0..4 {
                 let (narrowest, widest) = generate(name, &mut rng).unwrap().width_range_m();
                 assert!(
