@@ -27,6 +27,7 @@ use crate::kmeans::kmeans;
 use crate::math::{Point3, Pose, Real, Rotation, Vector3, pose_from_axes};
 
 use super::local::LocalPart;
+use super::neighbours::Neighbours;
 use super::select::SameGrasp;
 use super::{Grasp, PlanError, PlanRequest};
 
@@ -45,6 +46,8 @@ pub struct Scene<'a> {
     /// When planning must end: the earlier of the time budget's end and the caller's
     /// deadline. An explorer stops proposing once it has passed (see [`Scene::out_of_time`]).
     pub stop_at: Option<Instant>,
+    /// Each cloud point's neighbours, asked of the KD-tree once for the whole plan.
+    pub(crate) neighbours: Neighbours<'a>,
 }
 
 impl<'a> Scene<'a> {
@@ -69,13 +72,14 @@ impl<'a> Scene<'a> {
             return Err(PlanError::EmptyRegion);
         }
         // Built here, once, rather than by whichever parallel run needs it first.
-        let _ = surface.index();
+        let neighbours = Neighbours::new(surface.index(), points);
         Ok(Self {
             surface,
             gripper,
             request,
             region,
             stop_at,
+            neighbours,
         })
     }
 

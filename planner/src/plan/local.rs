@@ -13,6 +13,7 @@
 use crate::math::{Point3, Real, Vector3, to_real_vec};
 
 use super::explore::Scene;
+use super::neighbours::Radius;
 
 /// The smooth segment around an anchor, seen along an approach direction.
 #[derive(Debug, Clone)]
@@ -93,24 +94,21 @@ impl LocalPart {
         let expand_beyond = Self::EXPAND_BEYOND_LINK * Self::LINK_M;
         let mut full = false;
         while !full && let Some(i) = frontier.pop_front() {
-            scene
-                .surface
-                .index()
-                .for_each_within(&points[i], Self::LINK_M, |j| {
-                    full = full || members.len() >= Self::MAX_POINTS;
-                    if full
-                        || seen[j]
-                        || normals[i].dot(&normals[j]) < cos_smooth
-                        || Real::from((points[j] - origin).norm()) > reach
-                    {
-                        return;
-                    }
-                    seen[j] = true;
-                    members.push(j);
-                    if (points[j] - points[i]).norm() > expand_beyond {
-                        frontier.push_back(j);
-                    }
-                });
+            scene.neighbours.for_each(i, Radius::Link, |j| {
+                full = full || members.len() >= Self::MAX_POINTS;
+                if full
+                    || seen[j]
+                    || normals[i].dot(&normals[j]) < cos_smooth
+                    || Real::from((points[j] - origin).norm()) > reach
+                {
+                    return;
+                }
+                seen[j] = true;
+                members.push(j);
+                if (points[j] - points[i]).norm() > expand_beyond {
+                    frontier.push_back(j);
+                }
+            });
         }
         // Leave the buffer all false for the next call, touching only what was set.
         for &i in &members {

@@ -24,6 +24,7 @@
 mod evaluate;
 mod explore;
 mod local;
+mod neighbours;
 mod request;
 mod score;
 mod select;

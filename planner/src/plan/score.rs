@@ -2,10 +2,11 @@
 //! [`ScoreWeights::LIFT`], and the local part segment two of them are measured on.
 
 use crate::collision::GripperGeometry;
-use crate::isf::{IsfResult, ObjectSurface};
+use crate::isf::IsfResult;
 use crate::math::{Point3, Real, Vector3};
 
 use super::explore::Scene;
+use super::neighbours::Radius;
 
 /// The parts of a grasp's score, each in `[0, 1]`, higher is better.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -93,7 +94,7 @@ pub(super) fn score(
 ) -> ScoreParts {
     let pose = fit.scene_from_tool;
     let approach = pose.rotation * scene.gripper.approach_axis();
-    let segment = local_segment(scene.surface, fit);
+    let segment = local_segment(scene, fit);
     let tcp = Point3::from(pose.translation.vector);
     let centring = segment.centroid.map_or(0.0, |c| {
         let d = c - tcp;
@@ -130,10 +131,11 @@ struct Segment {
 /// The local part: cloud points connected to the points between the fingers over a smooth
 /// surface (see the `SEGMENT_*` constants of [`ScoreWeights`]); the scene's surface holds no
 /// point of the declared bin.
-fn local_segment(surface: &ObjectSurface, fit: &IsfResult) -> Segment {
+fn local_segment(scene: &Scene<'_>, fit: &IsfResult) -> Segment {
     /// Seed points lie within half the contact width plus this of the TCP, metres.
     const SEED_MARGIN_M: f32 = 0.001;
     let min_cos = ScoreWeights::SEGMENT_MAX_TURN_DEG.to_radians().cos();
+    let surface = scene.surface;
     let points = surface.cloud().points();
     let normals = surface.cloud().normals();
     let smooth = |i: usize, j: usize| normals.is_none_or(|n| n[i].dot(&n[j]) >= min_cos);
@@ -151,7 +153,7 @@ fn local_segment(surface: &ObjectSurface, fit: &IsfResult) -> Segment {
     while let Some(i) = queue.pop() {
         sum += points[i].coords.cast::<f64>();
         count += 1;
-        index.for_each_within(&points[i], ScoreWeights::SEGMENT_STEP_M, |j| {
+        scene.neighbours.for_each(i, Radius::Step, |j| {
             if !members[j]
                 && (points[j].coords - tcp).norm() <= ScoreWeights::SEGMENT_RADIUS_M
                 && smooth(i, j)
