@@ -120,9 +120,10 @@ impl<'a> Neighbours<'a> {
         let list = slot.get_or_init(|| {
             let list = match radius {
                 Radius::Link => self.query(i, radius),
-                // The link list, filtered by kiddo's own distance (squared, summed over x, y,
+                // The link list if there is one (it is not made for this: a step's query
+                // costs less), filtered by kiddo's own distance (squared, summed over x, y,
                 // z, the bound included): the tree's answer for the step, in its order.
-                Radius::Step => self.list(i, Radius::Link).map_or_else(
+                Radius::Step => self.lists[Radius::Link as usize][i].get().map_or_else(
                     || self.query(i, radius),
                     |link| {
                         let p = self.points[i];
