@@ -59,12 +59,19 @@ pub struct ClearReport {
     /// Of those, the ones no opening of the jaw fits in any direction (narrowest wider than
     /// the stroke, or widest narrower than the closed jaw): not counted in `cleared`.
     pub excluded: usize,
+    /// Of the fitting parts, those that some jaw direction the request's approach cone allows
+    /// fits, as the part lay when the bin was filled (see
+    /// [`grasp_sim::Part::width_range_within_tilt_m`]; the cone's axis is straight down): the
+    /// parts a pick from above could take if nothing were in the way.
+    pub fit_within_cone: usize,
     /// Picks tried.
     pub attempts: usize,
     /// Picks that lifted a part.
     pub successes: usize,
     /// Parts that fit the jaw and were lifted out.
     pub cleared_fitting: usize,
+    /// Of those, the parts counted in `fit_within_cone`.
+    pub cleared_within_cone: usize,
     /// Failed picks by cause: the hand touched something on the way in.
     pub approach_collisions: usize,
     /// …the jaw closed on no part.
@@ -116,6 +123,32 @@ pub fn round_seed(scene_seed: u64, round: usize) -> u64 {
     scene_seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (round as u64).wrapping_add(1)
 }
 
+/// Per part of `scene`, whether `gripper`'s stroke fits it some way, and whether it fits it
+/// with the jaw within `max_tilt_rad` of the horizontal as the part lies (a tool within that
+/// of straight down).
+fn fitting_parts(
+    scene: &grasp_sim::Scene,
+    gripper: &Gripper,
+    max_tilt_rad: Real,
+) -> (Vec<bool>, Vec<bool>) {
+    let fits = |(narrowest, widest): (f64, f64)| {
+        narrowest <= gripper.d_max_m() && widest >= gripper.d_min_m()
+    };
+    scene
+        .parts
+        .iter()
+        .map(|p| {
+            let some_way = fits(p.part.width_range_m());
+            let within_cone = some_way
+                && fits(
+                    p.part
+                        .width_range_within_tilt_m(&p.pose().rotation, max_tilt_rad),
+                );
+            (some_way, within_cone)
+        })
+        .unzip()
+}
+
 /// The tool's parking pose: 30 cm above the bin's rim at its centre, pointing down.
 fn home(bin: &grasp_sim::Bin) -> Pose {
     let c = [
@@ -144,11 +177,13 @@ pub fn clear_bin(
     progress: &mut dyn FnMut(&str),
 ) -> anyhow::Result<ClearReport> {
     let sim = generate_scene(&scene_config(preset, seed, parts))?;
-    let fits = |part: &grasp_sim::Part| {
-        let (narrowest, widest) = part.width_range_m();
-        narrowest <= gripper.d_max_m() && widest >= gripper.d_min_m()
-    };
-    let fitting: Vec<bool> = sim.scene.parts.iter().map(|p| fits(&p.part)).collect();
+    let (fitting, within_cone) = fitting_parts(
+        &sim.scene,
+        gripper,
+        request_for(&sim.scene.bin, settings.n, seed)
+            .approach
+            .max_tilt_rad,
+    );
     let mut cell = SimCell::new(&sim.scene, gripper.clone(), &home(&sim.scene.bin));
     let mut report = ClearReport {
         picker,
@@ -156,9 +191,11 @@ pub fn clear_bin(
         seed,
         parts: sim.scene.parts.len(),
         excluded: fitting.iter().filter(|f| !**f).count(),
+        fit_within_cone: within_cone.iter().filter(|f| **f).count(),
         attempts: 0,
         successes: 0,
         cleared_fitting: 0,
+        cleared_within_cone: 0,
         approach_collisions: 0,
         nothing_grasped: 0,
         slipped: 0,
@@ -211,6 +248,7 @@ pub fn clear_bin(
             (None, Some(part)) => {
                 report.successes += 1;
                 report.cleared_fitting += usize::from(fitting[part]);
+                report.cleared_within_cone += usize::from(within_cone[part]);
                 failures_in_a_row = 0;
                 continue;
             }

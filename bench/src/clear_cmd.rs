@@ -51,9 +51,13 @@ struct Summary {
     bins: usize,
     parts: usize,
     excluded: usize,
+    /// Parts that fit the jaw within the approach cone (see `ClearReport::fit_within_cone`).
+    fit_within_cone: usize,
     attempts: usize,
     success_rate: Option<f64>,
     cleared_fraction: Option<f64>,
+    /// Of the parts in `fit_within_cone`, the share lifted out.
+    cleared_within_cone_fraction: Option<f64>,
     approach_collisions: usize,
     nothing_grasped: usize,
     slipped: usize,
@@ -170,9 +174,13 @@ fn summarise(gripper: &str, part_set: &str, rows: &[ClearReport]) -> Summary {
         bins: planner.len(),
         parts: sum(|r| r.parts),
         excluded: sum(|r| r.excluded),
+        fit_within_cone: sum(|r| r.fit_within_cone),
         attempts: sum(|r| r.attempts),
         success_rate: rate(Picker::Planner, |r| (r.successes, r.attempts)),
         cleared_fraction: cleared,
+        cleared_within_cone_fraction: rate(Picker::Planner, |r| {
+            (r.cleared_within_cone, r.fit_within_cone)
+        }),
         approach_collisions: sum(|r| r.approach_collisions),
         nothing_grasped: sum(|r| r.nothing_grasped),
         slipped: sum(|r| r.slipped),
@@ -188,16 +196,18 @@ fn summarise(gripper: &str, part_set: &str, rows: &[ClearReport]) -> Summary {
 
 fn print_table(summaries: &[Summary]) {
     println!(
-        "{:<8} {:<8} {:<6} {:>5} {:>6} {:>5} {:>6} {:>8} {:>8} {:>6} {:>6} {:>6} {:>8} {:>8} {:>8} {:>7}",
+        "{:<8} {:<8} {:<6} {:>5} {:>6} {:>5} {:>5} {:>6} {:>8} {:>8} {:>8} {:>6} {:>6} {:>6} {:>8} {:>8} {:>8} {:>7}",
         "gripper",
         "parts",
         "preset",
         "bins",
         "parts",
         "excl",
+        "cone",
         "tries",
         "success",
         "cleared",
+        "clr_cone",
         "appr",
         "empty",
         "slip",
@@ -210,16 +220,18 @@ fn print_table(summaries: &[Summary]) {
     let num = |v: Option<f64>| v.map_or_else(|| "-".to_owned(), |v| format!("{v:.1}"));
     for s in summaries {
         println!(
-            "{:<8} {:<8} {:<6} {:>5} {:>6} {:>5} {:>6} {:>8} {:>8} {:>6} {:>6} {:>6} {:>8} {:>8} {:>8} {:>7}",
+            "{:<8} {:<8} {:<6} {:>5} {:>6} {:>5} {:>5} {:>6} {:>8} {:>8} {:>8} {:>6} {:>6} {:>6} {:>8} {:>8} {:>8} {:>7}",
             s.gripper,
             s.part_set,
             s.preset,
             s.bins,
             s.parts,
             s.excluded,
+            s.fit_within_cone,
             s.attempts,
             pct(s.success_rate),
             pct(s.cleared_fraction),
+            pct(s.cleared_within_cone_fraction),
             s.approach_collisions,
             s.nothing_grasped,
             s.slipped,

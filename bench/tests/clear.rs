@@ -27,6 +27,8 @@ fn check_accounting(r: &ClearReport) {
         "{r:?}"
     );
     assert!(r.cleared_fitting <= r.successes && r.cleared_fitting <= r.fitting());
+    assert!(r.fit_within_cone <= r.fitting() && r.cleared_within_cone <= r.cleared_fitting);
+    assert!(r.cleared_within_cone <= r.fit_within_cone, "{r:?}");
     assert_eq!(
         r.plan_ms.len(),
         r.attempts + usize::from(r.end == ClearEnd::NoGrasp)
@@ -40,6 +42,10 @@ fn the_planner_clears_most_of_a_light_bin_of_pins() {
     check_accounting(&r);
     assert_eq!(r.parts, 5);
     assert_eq!(r.excluded, 0, "a 20 mm pin fits the 10-30 mm jaw");
+    assert_eq!(
+        r.fit_within_cone, 5,
+        "a jaw across a lying pin is horizontal"
+    );
     assert!(r.attempts > 0);
     assert!(
         r.cleared_fitting >= 3,

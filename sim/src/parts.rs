@@ -8,6 +8,7 @@
 
 use std::collections::BTreeMap;
 use std::f32::consts::TAU;
+use std::f64::consts::FRAC_PI_2;
 
 use nalgebra::Point3;
 use rand::Rng;
@@ -49,25 +50,48 @@ pub struct Part {
 impl Part {
     /// The part's narrowest and widest extent over directions, metres: its width between two
     /// parallel planes touching it (a jaw closing on it along that direction), least and most
-    /// over 2000 directions spread evenly over the sphere (the narrowest within about 0.1 %).
-    /// A jaw whose stroke covers some width in this range fits the part some way.
+    /// over 2000 directions spread evenly over the sphere. The narrowest is within about
+    /// 0.1 % for a round part, and a few per cent over for a flat one, whose narrowest
+    /// direction falls between the directions (26.5 mm for a 25 mm-thick carton). A jaw whose
+    /// stroke covers some width in this range fits the part some way.
     #[must_use]
     pub fn width_range_m(&self) -> (f64, f64) {
+        self.width_range_within_tilt_m(&nalgebra::UnitQuaternion::identity(), FRAC_PI_2)
+    }
+
+    /// As [`Part::width_range_m`], over the jaw directions within `max_tilt_rad` of the
+    /// horizontal, the part turned by `base_from_part` (its pose's rotation): the widths a
+    /// jaw can close on when the tool approaches within `max_tilt_rad` of straight down (the
+    /// jaw closes across the approach).
+    #[must_use]
+    pub fn width_range_within_tilt_m(
+        &self,
+        base_from_part: &nalgebra::UnitQuaternion<f64>,
+        max_tilt_rad: f64,
+    ) -> (f64, f64) {
         const DIRECTIONS: usize = 2000;
         let vertices: Vec<nalgebra::Vector3<f64>> = self
             .hulls
             .iter()
             .flatten()
-            .map(|v| nalgebra::Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2])))
+            .map(|v| {
+                base_from_part
+                    * nalgebra::Vector3::new(f64::from(v[0]), f64::from(v[1]), f64::from(v[2]))
+            })
             .collect();
         if vertices.is_empty() {
             return (0.0, 0.0);
         }
+        let max_z = max_tilt_rad.clamp(0.0, FRAC_PI_2).sin();
         let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
         let (mut narrowest, mut widest) = (f64::INFINITY, 0.0f64);
-        // A Fibonacci lattice over the upper hemisphere: a width is the same both ways.
+        // A Fibonacci lattice over the upper hemisphere (a width is the same both ways), the
+        // directions steeper than the tilt left out.
         for k in 0..DIRECTIONS {
             let z = 1.0 - (k as f64 + 0.5) / DIRECTIONS as f64;
+            if z > max_z {
+                continue;
+            }
             let r = (1.0 - z * z).sqrt();
             let phi = golden * k as f64;
             let u = nalgebra::Vector3::new(r * phi.cos(), r * phi.sin(), z);
@@ -81,7 +105,11 @@ impl Part {
             narrowest = narrowest.min(hi - lo);
             widest = widest.max(hi - lo);
         }
-        (narrowest, widest)
+        if narrowest.is_finite() {
+            (narrowest, widest)
+        } else {
+            (0.0, 0.0)
+        }
     }
 }
 
@@ -859,6 +887,37 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn a_carton_lying_flat_is_too_wide_for_a_jaw_from_above_though_it_is_thin() {
+        let carton = generate(
+            "carton_66x45x25",
+            &mut rand_chacha::ChaCha8Rng::seed_from_u64(2),
+        )
+        .unwrap();
+        // The box's extents along its own axes.
+        let extent = |axis: usize| {
+            let along = carton.hulls.iter().flatten().map(|v| f64::from(v[axis]));
+            along.clone().fold(f64::NEG_INFINITY, f64::max) - along.fold(f64::INFINITY, f64::min)
+        };
+        let [x, y, z] = [extent(0), extent(1), extent(2)];
+        assert!(x > y && y > z, "the box lies flat: {x} x {y} x {z} m");
+        // The directions are a lattice: a flat face's width is met from a few per cent over.
+        let near = |got: f64, want: f64| (want..=1.08 * want).contains(&got);
+        // Every direction: the thin way, top to bottom.
+        let all = carton.width_range_m();
+        assert!(near(all.0, z), "{all:?}");
+        let upright = nalgebra::UnitQuaternion::identity();
+        assert_eq!(carton.width_range_within_tilt_m(&upright, FRAC_PI_2), all);
+        // A jaw within 45 degrees of the horizontal: its narrowest is across the box's top.
+        let cone = carton.width_range_within_tilt_m(&upright, 45f64.to_radians());
+        assert!(near(cone.0, y), "{cone:?}");
+        // On its long side the thin way is horizontal.
+        let on_side =
+            nalgebra::UnitQuaternion::from_axis_angle(&nalgebra::Vector3::x_axis(), FRAC_PI_2);
+        let side = carton.width_range_within_tilt_m(&on_side, 45f64.to_radians());
+        assert!(near(side.0, z), "{side:?}");
     }
 
     #[test]
