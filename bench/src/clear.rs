@@ -177,13 +177,14 @@ pub fn clear_bin(
     progress: &mut dyn FnMut(&str),
 ) -> anyhow::Result<ClearReport> {
     let sim = generate_scene(&scene_config(preset, seed, parts))?;
-    let (fitting, within_cone) = fitting_parts(
-        &sim.scene,
-        gripper,
-        request_for(&sim.scene.bin, settings.n, seed)
-            .approach
-            .max_tilt_rad,
+    let cone = request_for(&sim.scene.bin, settings.n, seed).approach;
+    // The cone's jaw directions are counted from the horizontal.
+    anyhow::ensure!(
+        cone.direction.z < 0.0 && cone.direction.xy().norm() < 1e-9,
+        "the fitting count assumes a straight-down approach, not {:?}",
+        cone.direction
     );
+    let (fitting, within_cone) = fitting_parts(&sim.scene, gripper, cone.max_tilt_rad);
     let mut cell = SimCell::new(&sim.scene, gripper.clone(), &home(&sim.scene.bin));
     let mut report = ClearReport {
         picker,

@@ -62,7 +62,8 @@ impl Part {
     /// As [`Part::width_range_m`], over the jaw directions within `max_tilt_rad` of the
     /// horizontal, the part turned by `base_from_part` (its pose's rotation): the widths a
     /// jaw can close on when the tool approaches within `max_tilt_rad` of straight down (the
-    /// jaw closes across the approach).
+    /// jaw closes across the approach). `(0, 0)` when no direction of the lattice is within
+    /// the tilt (a tilt under about 0.05°).
     #[must_use]
     pub fn width_range_within_tilt_m(
         &self,

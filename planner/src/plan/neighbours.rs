@@ -249,6 +249,12 @@ mod tests {
             neighbours.for_each(500, radius, |j| got.push(j));
             assert_eq!(got, direct(&index, &points[500], radius.metres()));
         }
+        assert!(
+            neighbours
+                .lists
+                .iter()
+                .all(|heads| heads.len() == points.len())
+        );
         assert!(neighbours.lists.iter().flatten().all(|l| l.get().is_none()));
         // A cloud over the point bound has no list heads at all.
         neighbours.lists = [Box::default(), Box::default()];
