@@ -233,6 +233,9 @@ pub struct IsfResult {
     pub patch_normals: Vec<Vector3>,
     /// Pairs that survived the filters at the result.
     pub inlier_pairs: usize,
+    /// Per finger, the object points its surviving pairs matched at the result (indices into
+    /// the surface's cloud, ascending).
+    pub contacts: Vec<Vec<u32>>,
     /// Whether the opposing patches face each other at the result.
     pub antipodal: bool,
     /// Iterations per pyramid level, index = level (0 = finest).
@@ -910,11 +913,13 @@ fn evaluate(
     let pairs = &work.pairs;
     let mut patch = vec![Vector3::zeros(); fingers];
     let mut counts = vec![0usize; fingers];
+    let mut contacts = vec![Vec::new(); fingers];
     let mut sq = 0.0;
     for pr in pairs {
         let f = gripper.surface()[pr.surface as usize].finger;
         patch[f] += pr.nq;
         counts[f] += 1;
+        contacts[f].push(pr.object);
         let p = finger_point(gripper, pr.surface, &pose, width);
         sq += (p - pr.q).dot(&pr.nq).powi(2);
     }
@@ -965,6 +970,13 @@ fn evaluate(
         coverage,
         patch_normals,
         inlier_pairs: pairs.len(),
+        contacts: contacts
+            .into_iter()
+            .map(|mut c| {
+                c.sort_unstable();
+                c
+            })
+            .collect(),
         antipodal,
         iterations_per_level,
         stop,

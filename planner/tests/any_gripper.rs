@@ -104,6 +104,20 @@ fn a_part_wider_than_the_stroke_every_way_is_given_up_without_fitting() {
     assert_eq!(result.stats.stop, PlanStop::Exhausted, "{:?}", result.stats);
 }
 
+#[test]
+fn a_fin_thinner_than_the_jaw_closes_is_not_grasped_on_the_jaws_end_stop() {
+    // 3 mm thick, 40 mm long, 25 mm tall, standing on the floor, against the flat jaw's 5 mm
+    // minimum: the fingers would meet its faces only with the jaw on its stop, squeezing
+    // nothing.
+    let surface = box_on_floor([0.003, 0.040, 0.025], 0.3, 0.001);
+    let g = catalogue::builtin("flat").unwrap();
+    let result = plan(&surface, &g, &request()).unwrap();
+    assert!(result.stats.isf_runs > 0, "{:?}", result.stats);
+    for w in widths(&result.grasps) {
+        assert!(w > g.d_min_m() + 1e-4, "{:?}", widths(&result.grasps));
+    }
+}
+
 /// The wide jaw's grasp across the 40 mm side of a 60 mm-tall box standing on the floor,
 /// its TCP `palm_gap_m` plus 40 mm (the palm's underside) below the box's top.
 fn palm_over_a_tall_box(palm_gap_m: Real) -> (ObjectSurface, Pick) {

@@ -1,5 +1,5 @@
-//! One ISF run and the checks of its result: quality gates, back-off from collisions, the
-//! pick's collision check, approach cone, workspace and robot reach, then the score.
+//! One ISF run and the checks of its result: quality gates, the fingers on one part, back-off
+//! from collisions, the pick's collision check, approach cone, workspace and robot reach, then the score.
 
 use std::borrow::Cow;
 use std::time::Instant;
@@ -11,6 +11,7 @@ use crate::reach::approach_within;
 use nalgebra::Translation3 as Translation;
 
 use super::explore::{Outcome, Proposal, Scene};
+use super::one_part::fingers_on_one_part;
 use super::score::score;
 use super::{Grasp, PlanError};
 
@@ -42,7 +43,8 @@ impl Gates {
     /// Weight of the default approach prior, metres per unit of axis error.
     const APPROACH_PRIOR_WEIGHT_M: Real = 0.02;
     /// A contact width this close to the jaw's limit means the part is wider than the jaw
-    /// opens, metres.
+    /// opens, or, at the closed limit, thinner than it closes (the jaw would stop on its end
+    /// stop and squeeze nothing), metres.
     const WIDTH_LIMIT_TOLERANCE_M: Real = 1e-6;
 }
 
@@ -133,11 +135,12 @@ impl<'s, 'a> Evaluator<'s, 'a> {
             || fit.rms_distance_m > max_rms_m
             || min_cov < Gates::MIN_COVERAGE
             || fit.contact_width_m >= self.scene.gripper.d_max_m() - Gates::WIDTH_LIMIT_TOLERANCE_M
+            || fit.contact_width_m <= self.scene.gripper.d_min_m() + Gates::WIDTH_LIMIT_TOLERANCE_M
     }
 
     /// The grasp a fit makes, or why it makes none.
     fn check(&self, fit: &IsfResult) -> Result<Box<Grasp>, Outcome> {
-        if self.poor_fit(fit, Gates::MAX_RMS_M) {
+        if self.poor_fit(fit, Gates::MAX_RMS_M) || !fingers_on_one_part(self.scene, fit) {
             return Err(Outcome::FitFailed);
         }
         let (fit, open) = self.collision_free(fit)?;

@@ -133,7 +133,8 @@ pub struct Proposal {
 /// What became of one ISF run.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Outcome {
-    /// ISF found no usable fit (no surface, poor fit, a part wider than the jaw).
+    /// ISF found no usable fit (no surface, poor fit, a part wider than the jaw opens or
+    /// thinner than it closes, the fingers on two parts).
     FitFailed,
     /// The fit collides along the pick, even backed off.
     Collision {

@@ -13,9 +13,9 @@
 //! 2. **Propose** a batch of ISF starts: the [`Explorer`] seam. [`Bandit`] is the paper's
 //!    baseline (k-means arms, lower confidence bound over the regret); a learned proposer
 //!    implements the same trait in a sibling crate.
-//! 3. **Evaluate** each start in parallel (`evaluate.rs`): ISF, quality gates, back-off from
-//!    collisions, the pick's collision check, approach cone, workspace and robot reach, then
-//!    the score ([`ScoreParts`], weighted by [`ScoreWeights::LIFT`]).
+//! 3. **Evaluate** each start in parallel (`evaluate.rs`): ISF, quality gates, the fingers on
+//!    one part (`one_part.rs`), back-off from collisions, the pick's collision check, approach
+//!    cone, workspace and robot reach, then the score ([`ScoreParts`], weighted by [`ScoreWeights::LIFT`]).
 //! 4. **Record**: each outcome's regret ([`Regret`]) goes back to the explorer; an accepted
 //!    grasp joins the set unless it is the same grasp as one already there
 //!    ([`SameGrasp`], the accept/replace rule in `select.rs`); a new one is streamed.
@@ -25,6 +25,7 @@ mod evaluate;
 mod explore;
 mod local;
 mod neighbours;
+mod one_part;
 mod request;
 mod score;
 mod select;
@@ -107,7 +108,8 @@ pub struct PlanStats {
     pub isf_runs: usize,
     /// ISF iterations over those runs and all levels.
     pub isf_iterations: usize,
-    /// Runs whose fit failed (no grasp, poor fit, part wider than the jaw).
+    /// Runs whose fit failed (no grasp, poor fit, part wider than the jaw opens or thinner than
+    /// it closes, the fingers on two parts).
     pub fit_failures: usize,
     /// Candidates rejected for collision with the cloud or the bin.
     pub collision_rejections: usize,
