@@ -29,9 +29,10 @@ const REACH_BEYOND_CONTACTS_M: Real = 0.010;
 /// sanity criterion).
 const MIN_CONVEX_ALIGNMENT: f32 = 0.5;
 
-/// Largest turn of the normal over a step that is not convex, degrees. Estimated normals blend across
-/// the crease between two touching parts, so that no single step there turns by much; a
-/// concave step is allowed only the turn that noise gives a flat face.
+/// Largest turn of the normal over a step that is not convex, degrees: about what sensor
+/// noise gives a flat face. Estimated normals blend across the crease between two touching
+/// parts, so each step there turns by only part of the crease's angle, and the limit must be
+/// well below it.
 const MAX_CONCAVE_TURN_DEG: f32 = 15.0;
 
 /// Whether every finger's contacts are connected to the first finger's over the cloud by
