@@ -1,5 +1,6 @@
 //! One ISF run and the checks of its result: quality gates, the fingers on one part, back-off
-//! from collisions, the pick's collision check, approach cone, workspace and robot reach, then the score.
+//! from collisions, the pick's collision check, approach cone, workspace and robot reach,
+//! then the score.
 
 use std::borrow::Cow;
 use std::time::Instant;
