@@ -912,13 +912,11 @@ fn evaluate(
     }
     let pairs = &work.pairs;
     let mut patch = vec![Vector3::zeros(); fingers];
-    let mut counts = vec![0usize; fingers];
     let mut contacts = vec![Vec::new(); fingers];
     let mut sq = 0.0;
     for pr in pairs {
         let f = gripper.surface()[pr.surface as usize].finger;
         patch[f] += pr.nq;
-        counts[f] += 1;
         contacts[f].push(pr.object);
         let p = finger_point(gripper, pr.surface, &pose, width);
         sq += (p - pr.q).dot(&pr.nq).powi(2);
@@ -946,7 +944,7 @@ fn evaluate(
             .max(1)
     };
     let coverage = (0..fingers)
-        .map(|j| counts[j] as Real / per_finger_points(j) as Real)
+        .map(|j| contacts[j].len() as Real / per_finger_points(j) as Real)
         .collect();
     let rms_distance_m = if pairs.is_empty() {
         0.0

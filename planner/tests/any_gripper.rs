@@ -112,7 +112,8 @@ fn a_fin_thinner_than_the_jaw_closes_is_not_grasped_on_the_jaws_end_stop() {
     let surface = box_on_floor([0.003, 0.040, 0.025], 0.3, 0.001);
     let g = catalogue::builtin("flat").unwrap();
     let result = plan(&surface, &g, &request()).unwrap();
-    assert!(result.stats.isf_runs > 0, "{:?}", result.stats);
+    // Grasps remain: across its 40 mm length, between its end faces.
+    assert!(!result.grasps.is_empty(), "{:?}", result.stats);
     for w in widths(&result.grasps) {
         assert!(w > g.d_min_m() + 1e-4, "{:?}", widths(&result.grasps));
     }

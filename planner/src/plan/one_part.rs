@@ -58,6 +58,7 @@ pub(super) fn fingers_on_one_part(scene: &Scene<'_>, fit: &IsfResult) -> bool {
         return true;
     }
     let reach = (0.5 * fit.contact_width_m + REACH_BEYOND_CONTACTS_M) as f32;
+    let reach2 = reach * reach;
     let tcp = nalgebra::Point3::from(fit.scene_from_tool.translation.vector.cast::<f32>());
     let min_cos = MAX_CONCAVE_TURN_DEG.to_radians().cos();
     // Where the search heads: the other fingers' contacts, all of them (two fingers: the one).
@@ -90,7 +91,7 @@ pub(super) fn fingers_on_one_part(scene: &Scene<'_>, fit: &IsfResult) -> bool {
             return true;
         }
         scene.neighbours.for_each(i, Radius::Step, |j| {
-            if seen[j] || (points[j] - tcp).norm() > reach {
+            if seen[j] || (points[j] - tcp).norm_squared() > reach2 {
                 return;
             }
             let flat = normals[i].dot(&normals[j]) >= min_cos;
