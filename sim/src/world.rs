@@ -11,6 +11,13 @@ pub(crate) const DT_S: f32 = 1.0 / 240.0;
 pub const FRICTION: f32 = 0.6;
 /// The typical size of a part, for rapier's length-dependent tolerances, metres.
 const LENGTH_UNIT_M: f32 = 0.05;
+/// The natural frequency of rapier's contact springs, Hz. Rapier's contacts are soft: a
+/// sustained push sinks one body into another until the spring carries it. At rapier's
+/// default of 30 Hz the fingers' 28 N squeeze sank the flat pads 7.5 mm into each end face of
+/// a 48.5 mm pin held lengthwise, and closing from 3 mm higher on it they passed through the
+/// pin altogether. At 300 Hz they stop within 0.1 mm of its faces, and a pin resting on the
+/// floor no longer sinks 0.3 mm into it.
+const CONTACT_NATURAL_FREQUENCY_HZ: f32 = 300.0;
 /// Restitution: industrial parts barely bounce.
 pub(crate) const RESTITUTION: f32 = 0.05;
 
@@ -52,6 +59,7 @@ impl World {
         let params = IntegrationParameters {
             dt: DT_S,
             length_unit: LENGTH_UNIT_M,
+            contact_natural_frequency: CONTACT_NATURAL_FREQUENCY_HZ,
             ..IntegrationParameters::default()
         };
         Self {

@@ -244,6 +244,36 @@ fn a_good_grasp_lifts_and_a_missed_or_weak_one_fails() {
     assert!(lift_test(&sim.scene, &gripper, &tool, 0.05, &params).is_err());
 }
 
+/// Contacts are stiff: the flat pads closing with 28 N on the end faces of a pin held
+/// lengthwise stop at its faces, whatever height on them they press. (With rapier's default
+/// contact springs the pads sank 7.5 mm into each face, and from 3 mm higher they passed
+/// through the pin and closed on their end stop.)
+#[test]
+fn fingers_squeezing_a_part_stop_at_its_faces() {
+    let sim = scene_of(Preset::Single, 7, &["pin_d16"]);
+    let gripper = grasp_planner::catalogue::builtin("flat").unwrap();
+    let placed = &sim.scene.parts[0];
+    let pose = placed.pose();
+    let axis = pose.rotation * Vector3::z();
+    assert!(axis.z.abs() < 0.1, "the pin lies on its side: {axis:?}");
+    let length = placed.part.dimensions_m["length_m"];
+    let radius = placed.part.dimensions_m["radius_m"];
+    assert!(length < gripper.d_max_m() - 0.002, "{length}");
+    for above_axis_m in [0.002, 0.005] {
+        let centre = Point3::from(pose.translation.vector + Vector3::z() * above_axis_m);
+        let tool = pose_from_axes(centre, -Vector3::z(), axis).unwrap();
+        let lift = lift_test(&sim.scene, &gripper, &tool, length, &LiftParams::default()).unwrap();
+        assert!(lift.success, "{above_axis_m} m above the axis: {lift:?}");
+        assert!(
+            lift.closed_width_m > length - 0.0005,
+            "closed to {} mm on a {} mm pin (r = {} mm), {above_axis_m} m above its axis",
+            lift.closed_width_m * 1e3,
+            length * 1e3,
+            radius * 1e3
+        );
+    }
+}
+
 /// A grip carries its part by friction: two fingers pressing with `F` hold a part of weight
 /// `W` through the lift when `2µF` is well above `W`, and let it slip when `2µF` is below `W`.
 /// (With rapier's acceleration-based motor a stalled finger pushed with 2.5 N whatever the
