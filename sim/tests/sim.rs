@@ -274,6 +274,27 @@ fn fingers_squeezing_a_part_stop_at_its_faces() {
     }
 }
 
+/// A firm grip holds a part away from its middle: the flat pads across a lying pin 10 and
+/// 20 mm from its middle lift it without its turning in the grip. (With rapier's default 4
+/// solver iterations it turned by 30° and more, far beyond what the contacts' friction allows.)
+#[test]
+fn a_firm_grip_off_the_middle_lifts_without_turning() {
+    let sim = scene_of(Preset::Single, 4, &["pin_d20"]);
+    let gripper = grasp_planner::catalogue::builtin("flat").unwrap();
+    let (tool, width) = top_grasp_on_pin(&sim.scene);
+    let axis = sim.scene.parts[0].pose().rotation * Vector3::z();
+    for off_m in [0.01, 0.02] {
+        let off = nalgebra::Translation3::from(axis * off_m) * tool;
+        let lift = lift_test(&sim.scene, &gripper, &off, width, &LiftParams::default()).unwrap();
+        assert!(lift.success, "{off_m} m off the middle: {lift:?}");
+        assert!(
+            lift.rotated_rad < 15f64.to_radians(),
+            "{off_m} m off the middle, turned {} deg",
+            lift.rotated_rad.to_degrees()
+        );
+    }
+}
+
 /// A grip carries its part by friction: two fingers pressing with `F` hold a part of weight
 /// `W` through the lift when `2µF` is well above `W`, and let it slip when `2µF` is below `W`.
 /// (With rapier's acceleration-based motor a stalled finger pushed with 2.5 N whatever the
