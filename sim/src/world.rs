@@ -20,10 +20,10 @@ const LENGTH_UNIT_M: f32 = 0.05;
 const CONTACT_NATURAL_FREQUENCY_HZ: f32 = 300.0;
 /// Rapier's solver iterations per step. A grip is many small contacts (the pads' balls)
 /// between two fingers on joints and a part; at rapier's default of 4 the solve is far from
-/// converged. A 143 g pin held 10 mm from its middle by the flat pads then turned 30–43° in
-/// the grip on the lift, though friction along the pads' contact lines (µF·L/4 a pad) carries
-/// five times its 0.014 N·m. At 12 it turns by about 1–10°, and scenes take about 13 % longer
-/// to settle.
+/// converged. A 143 g pin held 10 mm from its middle by the flat pads then turned 7–43° in
+/// the grip on the lift (past the 30° a lift allows at two of four heights), though friction
+/// along the pads' contact lines (µF·L/4 a pad) should carry five times its 0.014 N·m. At 12
+/// it turns by about 1–10°, and scenes take about 13 % longer to settle.
 const SOLVER_ITERATIONS: usize = 12;
 /// Restitution: industrial parts barely bounce.
 pub(crate) const RESTITUTION: f32 = 0.05;

@@ -175,12 +175,18 @@ fn the_underside_of_a_plate_on_the_floor_is_not_seen() {
     );
 }
 
+/// The scene's first part, a pin, lying on its side: its pose and its axis.
+fn lying_pin(scene: &Scene) -> (grasp_planner::math::Pose, Vector3) {
+    let pose = scene.parts[0].pose();
+    let axis = pose.rotation * Vector3::z();
+    assert!(axis.z.abs() < 0.1, "the pin lies on its side: {axis:?}");
+    (pose, axis)
+}
+
 /// A grasp from straight above across a pin lying on the floor: TCP on its axis, jaw across it.
 fn top_grasp_on_pin(scene: &Scene) -> (grasp_planner::math::Pose, f64) {
     let placed = &scene.parts[0];
-    let pose = placed.pose();
-    let axis = pose.rotation * Vector3::z();
-    assert!(axis.z.abs() < 0.1, "the pin lies on its side: {axis:?}");
+    let (pose, axis) = lying_pin(scene);
     let jaw = Vector3::z().cross(&axis);
     let centre = Point3::from(pose.translation.vector);
     let tool = pose_from_axes(centre, -Vector3::z(), jaw).unwrap();
@@ -253,9 +259,7 @@ fn fingers_squeezing_a_part_stop_at_its_faces() {
     let sim = scene_of(Preset::Single, 7, &["pin_d16"]);
     let gripper = grasp_planner::catalogue::builtin("flat").unwrap();
     let placed = &sim.scene.parts[0];
-    let pose = placed.pose();
-    let axis = pose.rotation * Vector3::z();
-    assert!(axis.z.abs() < 0.1, "the pin lies on its side: {axis:?}");
+    let (pose, axis) = lying_pin(&sim.scene);
     let length = placed.part.dimensions_m["length_m"];
     let radius = placed.part.dimensions_m["radius_m"];
     assert!(length < gripper.d_max_m() - 0.002, "{length}");
@@ -282,7 +286,7 @@ fn a_firm_grip_off_the_middle_lifts_without_turning() {
     let sim = scene_of(Preset::Single, 4, &["pin_d20"]);
     let gripper = grasp_planner::catalogue::builtin("flat").unwrap();
     let (tool, width) = top_grasp_on_pin(&sim.scene);
-    let axis = sim.scene.parts[0].pose().rotation * Vector3::z();
+    let (_, axis) = lying_pin(&sim.scene);
     for off_m in [0.01, 0.02] {
         let off = nalgebra::Translation3::from(axis * off_m) * tool;
         let lift = lift_test(&sim.scene, &gripper, &off, width, &LiftParams::default()).unwrap();
