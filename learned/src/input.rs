@@ -22,11 +22,19 @@ pub const BORDER_PX: u32 = 15;
 /// bin at the default gripper's pixel): a larger region is left to the bandit, so that
 /// inference stays a few tens of milliseconds. Training renders under the same limit.
 pub const MAX_PIXELS: u64 = 320 * 320;
+/// A height map's width and height are rounded up to a multiple of this many pixels (empty
+/// ones on the far side). The network runs through a session planned for each image size
+/// ([`crate::model::MAX_PLANNED_SIZES`] kept), and planning one costs about as much as a run:
+/// a cell's regions of interest differ by a few pixels from scan to scan as its bin empties,
+/// and rounded they share a few sizes. The added pixels change no output over the region:
+/// they lie beyond its border, outside every region pixel's receptive field.
+pub const SIZE_STEP_PX: u32 = 16;
 /// Normalised heights are clamped to this magnitude.
 pub const HEIGHT_CLAMP: f32 = 3.0;
 
 /// The height map of a prepared scene as the network sees it: the region of interest viewed
-/// along the approach at `pixel_m` a pixel, with the rendered border, within [`MAX_PIXELS`].
+/// along the approach at `pixel_m` a pixel, with the rendered border, its size rounded up to
+/// [`SIZE_STEP_PX`], within [`MAX_PIXELS`].
 /// Inference, the training set and experience all render through this.
 pub fn render_scene(
     scene: &grasp_planner::plan::Scene<'_>,
@@ -38,6 +46,7 @@ pub fn render_scene(
         &scene.request.approach.direction,
         pixel_m,
         BORDER_PX,
+        SIZE_STEP_PX,
         MAX_PIXELS,
     )
 }

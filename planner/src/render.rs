@@ -232,16 +232,18 @@ impl HeightMap {
 
 /// Renders the cloud points `indices` into a [`HeightMap`] looking along `approach` (unit),
 /// `pixel_m` per pixel, framed on the points' extent across the approach plus `border_px`
-/// empty pixels each side. The image axes are fixed by the approach alone (the scene's `x`
-/// projected, or `y` when the approach is along `x`), so one scene gives one image. An image
-/// over `max_pixels` (and always one over [`HeightMap::MAX_PIXELS`]) is refused before
-/// anything is allocated.
+/// empty pixels each side, its width and height then rounded up to a multiple of
+/// `size_step_px` with empty pixels on the far side (0 or 1: no rounding). The image axes
+/// are fixed by the approach alone (the scene's `x` projected, or `y` when the approach is
+/// along `x`), so one scene gives one image. An image over `max_pixels` (and always one over
+/// [`HeightMap::MAX_PIXELS`]) is refused before anything is allocated.
 pub fn render_height_map(
     cloud: &crate::PointCloud,
     indices: &[usize],
     approach: &crate::math::Vector3,
     pixel_m: f64,
     border_px: u32,
+    size_step_px: u32,
     max_pixels: u64,
 ) -> Result<HeightMap, HeightMapError> {
     use crate::math::Vector3;
@@ -270,7 +272,11 @@ pub fn render_height_map(
         }
     }
     let border = f64::from(border_px);
-    let size = |k: usize| ((hi[k] - lo[k]) / pixel_m).floor() + 1.0 + 2.0 * border;
+    let step = f64::from(size_step_px.max(1));
+    let size = |k: usize| {
+        let framed = ((hi[k] - lo[k]) / pixel_m).floor() + 1.0 + 2.0 * border;
+        (framed / step).ceil() * step
+    };
     let (w, h) = (size(0), size(1));
     let max = max_pixels.min(HeightMap::MAX_PIXELS);
     if w * h > max as f64 {
@@ -402,8 +408,16 @@ mod tests {
         ];
         let cloud = crate::PointCloud::new(pts).unwrap();
         let down = Vector3::new(0.0, 0.0, -1.0);
-        let map =
-            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, HeightMap::MAX_PIXELS).unwrap();
+        let map = render_height_map(
+            &cloud,
+            &[0, 1, 2],
+            &down,
+            0.001,
+            2,
+            1,
+            HeightMap::MAX_PIXELS,
+        )
+        .unwrap();
         // 20 × 10 mm at 1 mm a pixel, one more for the far edge, two each side (the f32
         // coordinates may fall a hair short of the edge).
         assert!((24..=25).contains(&map.width_px) && (14..=15).contains(&map.height_px));
@@ -414,8 +428,31 @@ mod tests {
         assert_eq!(map.height_m.iter().filter(|h| h.is_finite()).count(), 2);
         let dir = Vector3::new(0.6, 0.8, 0.0);
         assert!((map.direction_at(map.angle_of(&dir)) - dir).norm() < 1e-12);
+        // Rounded up to 16 pixels: the same points in the same pixels, the added pixels empty
+        // on the far side, and the rounded size is what the limit checks.
+        let rounded = render_height_map(
+            &cloud,
+            &[0, 1, 2],
+            &down,
+            0.001,
+            2,
+            16,
+            HeightMap::MAX_PIXELS,
+        )
+        .unwrap();
+        assert_eq!((rounded.width_px, rounded.height_px), (32, 16));
+        assert_eq!(rounded.origin, map.origin);
+        assert_eq!(rounded.pixel_of(&P::new(0.0, 0.0, 0.0)), Some((u, v)));
+        assert_eq!(rounded.height_m.iter().filter(|h| h.is_finite()).count(), 2);
+        assert_eq!(
+            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, 16, 32 * 16 - 1).err(),
+            Some(HeightMapError::TooLarge {
+                pixels: 32 * 16,
+                max: 32 * 16 - 1
+            })
+        );
         assert!(matches!(
-            render_height_map(&cloud, &[0, 2], &down, 1e-9, 0, u64::MAX),
+            render_height_map(&cloud, &[0, 2], &down, 1e-9, 0, 1, u64::MAX),
             Err(HeightMapError::TooLarge {
                 max: HeightMap::MAX_PIXELS,
                 ..
@@ -424,14 +461,14 @@ mod tests {
         // The caller's own limit, below the image's size.
         let pixels = u64::from(map.width_px * map.height_px);
         assert_eq!(
-            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, pixels - 1).err(),
+            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, 1, pixels - 1).err(),
             Some(HeightMapError::TooLarge {
                 pixels,
                 max: pixels - 1
             })
         );
         assert_eq!(
-            render_height_map(&cloud, &[], &down, 0.001, 0, HeightMap::MAX_PIXELS),
+            render_height_map(&cloud, &[], &down, 0.001, 0, 1, HeightMap::MAX_PIXELS),
             Err(HeightMapError::Empty)
         );
     }
