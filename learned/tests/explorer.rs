@@ -1,7 +1,8 @@
 //! The learned explorer's bounds, with the shipped default model: a deadline already past
 //! when the scene is ready leaves rendering and inference undone (the bandit gets whatever
 //! time there is), and a region too large for the network's input is planned by the bandit
-//! alone, the plan saying why (an `Ok` plan, not an error).
+//! alone, the plan saying why (an `Ok` plan, not an error). Rounding the map's size changes no
+//! output over the region.
 
 use std::time::Instant;
 
@@ -142,4 +143,70 @@ fn same_request_same_learned_grasps_in_pools_of_one_and_two_threads() {
     assert!(!one.result.grasps.is_empty(), "no grasp on three pins");
     assert_eq!(one.result.grasps, two.result.grasps);
     assert_eq!(one.result.stats.isf_runs, two.result.stats.isf_runs);
+}
+
+/// Rounding the height map's size up to [`SIZE_STEP_PX`] adds only empty pixels beyond the
+/// border: the network's maps over every seen pixel are those of the map as framed.
+#[test]
+fn rounding_the_map_size_changes_no_output_over_the_region() {
+    use grasp_learned::input::{BORDER_PX, MAX_PIXELS, SIZE_STEP_PX};
+    let surface = pin_on_floor(0.037);
+    let model = shipped_model();
+    let all: Vec<usize> = (0..surface.cloud().len()).collect();
+    let down = -nalgebra::Vector3::z();
+    let render = |step: u32| {
+        grasp_planner::render::render_height_map(
+            surface.cloud(),
+            &all,
+            &down,
+            model.info().pixel_m,
+            BORDER_PX,
+            step,
+            MAX_PIXELS,
+        )
+        .expect("renders")
+    };
+    let (framed, rounded) = (render(1), render(SIZE_STEP_PX));
+    assert!(
+        framed.width_px % SIZE_STEP_PX != 0 && framed.height_px % SIZE_STEP_PX != 0,
+        "the scene must need rounding both ways: {} × {}",
+        framed.width_px,
+        framed.height_px
+    );
+    assert_eq!(
+        rounded.width_px,
+        framed.width_px.next_multiple_of(SIZE_STEP_PX)
+    );
+    assert_eq!(
+        rounded.height_px,
+        framed.height_px.next_multiple_of(SIZE_STEP_PX)
+    );
+    let (a, b) = (
+        model.predict(&framed).expect("runs"),
+        model.predict(&rounded).expect("runs"),
+    );
+    let mut compared = 0;
+    for v in 0..framed.height_px {
+        for u in 0..framed.width_px {
+            let i = (v * framed.width_px + u) as usize;
+            let j = (v * rounded.width_px + u) as usize;
+            assert_eq!(framed.point[i], rounded.point[j], "pixel ({u}, {v})");
+            if framed.point[i] == u32::MAX {
+                continue;
+            }
+            compared += 1;
+            // Angles as jaw directions (modulo half a turn), so a wrap at ±90° is no difference.
+            for (name, difference) in [
+                ("quality", a.quality[i] - b.quality[j]),
+                ("angle", (a.angle_rad[i] - b.angle_rad[j]).sin()),
+                ("width", a.width_fraction[i] - b.width_fraction[j]),
+            ] {
+                assert!(
+                    difference.abs() < 1e-4,
+                    "{name} at ({u}, {v}): {difference}"
+                );
+            }
+        }
+    }
+    assert!(compared > 100, "{compared} seen pixels compared");
 }
