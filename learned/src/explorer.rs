@@ -3,7 +3,7 @@
 use grasp_planner::cancel::Cancel;
 use grasp_planner::math::Real;
 use grasp_planner::plan::{
-    Feedback, Outcome, Proposal, SameGrasp, Scene, over_known_grasp, start_near,
+    Feedback, Outcome, Proposal, SameGrasp, Scene, over_known_grasp, start_below,
 };
 use grasp_planner::{
     Bandit, Explorer, Grasp, Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult,
@@ -11,14 +11,14 @@ use grasp_planner::{
 };
 
 use crate::model::{Maps, Model, ModelError};
-use rayon::prelude::*;
 
 /// The [`Proposal::source`] of the learned explorer's starts.
 pub const SOURCE: &str = grasp_planner::plan::LEARNED_EXPLORER;
 
-/// Proposes ISF starts at the model's best pixels, in order of predicted quality, each the
-/// shared start policy ([`start_near`]) at the pixel's highest point with the jaw the model
-/// predicts; falls back to the [`Bandit`] when the peaks run out, fall below
+/// Proposes ISF starts at the model's best pixels, in order of predicted quality, each with
+/// the jaw direction and opening the model predicts there and the TCP below the pixel's
+/// highest point ([`start_below`]: the model was trained on the starts' TCP pixels, so the
+/// part is not read from the cloud again); falls back to the [`Bandit`] when the peaks run out, fall below
 /// [`LearnedExplorer::MIN_QUALITY`], or [`LearnedExplorer::MISSES_BEFORE_FALLBACK`] learned
 /// starts in a row bring no new grasp. A scene the model cannot read (too large an image, a
 /// runtime error) is planned by the bandit alone; [`LearnedExplorer::model_error`] says why.
@@ -27,8 +27,6 @@ pub struct LearnedExplorer {
     next: usize,
     misses_in_row: usize,
     fallback: Option<Bandit>,
-    /// Scratch space of [`start_near`], one per start read at once.
-    seen: Vec<Vec<bool>>,
     error: Option<ModelError>,
     inference_s: f64,
 }
@@ -40,6 +38,8 @@ pub struct Peak {
     pub point: usize,
     /// The jaw direction, scene frame.
     pub jaw: grasp_planner::math::Vector3,
+    /// The jaw opening, metres (within the stroke).
+    pub width_m: Real,
     /// The predicted quality.
     pub quality: f32,
 }
@@ -69,7 +69,6 @@ impl LearnedExplorer {
             next: 0,
             misses_in_row: 0,
             fallback: None,
-            seen: Vec::new(),
             error,
             inference_s: t.elapsed().as_secs_f64(),
         }
@@ -110,36 +109,17 @@ impl Explorer for LearnedExplorer {
         let approach = scene.request.approach.direction;
         let points = scene.surface.cloud().points();
         while out.len() - start_len < count && !self.learned_done() && !scene.out_of_time() {
-            // The next peaks not over a known grasp, as many as starts are still wanted: their
-            // starts are read in parallel (each reads the part around its peak), then taken in
-            // peak order, which proposes exactly what reading them one by one would.
-            let want = count - (out.len() - start_len);
-            let mut candidates = Vec::with_capacity(want);
-            while candidates.len() < want && self.next < self.peaks.len() {
-                let k = self.next;
-                self.next += 1;
-                if !over_known_grasp(&points[self.peaks[k].point].cast::<Real>(), accepted) {
-                    candidates.push(k);
-                }
+            let k = self.next;
+            self.next += 1;
+            let peak = self.peaks[k];
+            let top = points[peak.point].cast::<Real>();
+            if !over_known_grasp(&top, accepted) {
+                out.push(Proposal {
+                    start: start_below(scene.gripper, top, approach, peak.jaw, peak.width_m),
+                    arm: k,
+                    source: SOURCE,
+                });
             }
-            if self.seen.len() < candidates.len() {
-                self.seen.resize_with(candidates.len(), Vec::new);
-            }
-            let peaks = &self.peaks;
-            let starts: Vec<_> = candidates
-                .par_iter()
-                .zip(self.seen.par_iter_mut())
-                .map(|(&k, seen)| {
-                    let peak = peaks[k];
-                    start_near(scene, peak.point, approach, seen, |_| peak.jaw)
-                        .map(|start| (k, start))
-                })
-                .collect();
-            out.extend(starts.into_iter().flatten().map(|(k, start)| Proposal {
-                start,
-                arm: k,
-                source: SOURCE,
-            }));
         }
         let left = count - (out.len() - start_len);
         if left > 0 && self.learned_done() {
@@ -172,6 +152,7 @@ fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
         return Ok(Vec::new());
     }
     let maps = model.predict(&map)?;
+    let d_max = scene.gripper.d_max_m();
     let radius = (LearnedExplorer::PEAK_SPACING_M / info.pixel_m)
         .ceil()
         .max(1.0) as i64;
@@ -182,6 +163,7 @@ fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
         .map(|cell| Peak {
             point: map.point[cell] as usize,
             jaw: map.direction_at(f64::from(maps.angle_rad[cell])),
+            width_m: f64::from(maps.width_fraction[cell]) * d_max,
             quality: maps.quality[cell],
         })
         .collect())

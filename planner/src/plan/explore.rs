@@ -432,7 +432,8 @@ fn choose_arm(arms: &[Arm], virtual_pulls: &[usize]) -> usize {
 }
 
 /// The start policy at cloud point `anchor` for a tool moving along `approach` (unit), shared
-/// by every explorer: it reads the part around the anchor (its smooth segment, `local.rs`) and
+/// by the explorers that choose only where to start (the bandit, the training survey; the
+/// learned explorer, whose model also says how, uses [`start_below`]): it reads the part around the anchor (its smooth segment, `local.rs`) and
 /// puts the jaw along the first of `jaw` (given the part's main and second axes, or `None`
 /// when too few points are around to read a part), the part's second axis and its main axis
 /// that the stroke spans; the TCP at the middle of the part's extent that way, at the height
@@ -468,6 +469,27 @@ pub fn start_near(
             start_at(g, span.centre, approach, *dir, width)
         })
     })
+}
+
+/// The start for a jaw whose direction and opening are already known (the learned explorer's
+/// model predicts both), read from no part: the opening `width_m` within the stroke; the
+/// part's extent taken as that opening less [`Bandit::START_MARGIN_M`] each side, as
+/// [`start_near`] opens the jaw; the TCP half that extent below `top` (the part's highest
+/// point there) along `approach` (unit), and at least the least flank depth `start_near` uses: the
+/// middle of a round part's section, and ISF fits the rest. Reading the part around a start
+/// ([`start_near`]) costs milliseconds on a dense cloud; this costs nothing.
+#[must_use]
+pub fn start_below(
+    gripper: &Gripper,
+    top: Point3,
+    approach: Vector3,
+    jaw: Vector3,
+    width_m: Real,
+) -> IsfStart {
+    let width = width_m.clamp(gripper.d_min_m(), gripper.d_max_m());
+    let extent = (width - 2.0 * Bandit::START_MARGIN_M).max(0.0);
+    let depth = (0.5 * extent).max(LocalPart::MIN_FLANK_DEPTH_M);
+    start_at(gripper, top + approach * depth, approach, jaw, width)
 }
 
 /// Whether scene point `p` lies within the same-grasp distance of an accepted grasp's TCP,
@@ -525,6 +547,41 @@ mod tests {
             pulls,
             regret_sum,
             ..Arm::default()
+        }
+    }
+
+    #[test]
+    fn a_start_below_a_top_puts_the_tcp_half_the_part_down_with_the_jaw_open_as_given() {
+        let g = crate::catalogue::builtin("default").expect("built-in");
+        let (d_min, d_max) = (g.d_min_m(), g.d_max_m());
+        let top = Point3::new(0.1, 0.2, 0.05);
+        let (approach, jaw) = (-Vector3::z(), Vector3::x());
+        let margin = Bandit::START_MARGIN_M;
+        // (asked width, width expected, depth of the TCP below the top expected)
+        let cases = [
+            // A 20 mm part: the TCP 10 mm down, at the middle of a 20 mm pin's section.
+            (0.020 + 2.0 * margin, 0.020 + 2.0 * margin, 0.010),
+            // A thin part: no shallower than the least flank depth.
+            (d_min, d_min, LocalPart::MIN_FLANK_DEPTH_M),
+            // Beyond the stroke either way: the width is clamped, the depth follows it.
+            (1.0, d_max, 0.5 * (d_max - 2.0 * margin)),
+            (0.0, d_min, LocalPart::MIN_FLANK_DEPTH_M),
+        ];
+        for (asked, width, depth) in cases {
+            let start = start_below(&g, top, approach, jaw, asked);
+            assert!(
+                (start.width_m - width).abs() < 1e-12,
+                "{asked}: {}",
+                start.width_m
+            );
+            let tcp = Point3::from(start.scene_from_tool.translation.vector);
+            assert!(
+                (tcp - (top + approach * depth)).norm() < 1e-12,
+                "{asked}: {tcp}"
+            );
+            let r = start.scene_from_tool.rotation;
+            assert!((r * g.approach_axis() - approach).norm() < 1e-9);
+            assert!((r * g.jaw_axis()).cross(&jaw).norm() < 1e-9);
         }
     }
 

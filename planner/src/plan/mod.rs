@@ -41,7 +41,7 @@ use crate::math::{Pose, Real, Vector3};
 
 pub use explore::{
     Bandit, Explorer, Feedback, LEARNED_EXPLORER, Outcome, Proposal, Regret, Scene,
-    over_known_grasp, start_at, start_near, without_bin_surfaces,
+    over_known_grasp, start_at, start_below, start_near, without_bin_surfaces,
 };
 pub use request::{
     ApproachConstraint, DEFAULT_BATCH_SIZE, DEFAULT_CLEARANCE_M, MAX_BATCH_SIZE, MAX_CLEARANCE_M,
