@@ -1,14 +1,17 @@
 //! The learned explorer's bounds, with the shipped default model: a deadline already past
 //! when the scene is ready leaves rendering and inference undone (the bandit gets whatever
 //! time there is), and a region too large for the network's input is planned by the bandit
-//! alone, the plan saying why (an `Ok` plan, not an error). Rounding the map's size changes no
+//! alone, the plan saying why (an `Ok` plan, not an error). Its starts open the jaw as the
+//! model predicts and put the TCP down a part's side. Rounding the map's size changes no
 //! output over the region.
 
 use std::time::Instant;
 
 use grasp_learned::{LearnedExplorer, Model, ModelError, plan_learned};
 use grasp_planner::math::Pose;
-use grasp_planner::{Cancel, ObjectSurface, PlanRequest, PointCloud, catalogue, synthetic};
+use grasp_planner::{
+    Cancel, Explorer, ObjectSurface, PlanRequest, PointCloud, catalogue, synthetic,
+};
 
 fn shipped_model() -> Model {
     let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
@@ -105,9 +108,59 @@ fn a_region_too_large_for_the_network_is_left_to_the_bandit() {
     }
 }
 
+#[test]
+fn learned_starts_open_the_jaw_as_predicted_with_the_tcp_down_the_parts_side() {
+    // The pin lies along x on the floor (z = 0), its top at z = 20 mm.
+    let surface = pin_on_floor(0.1);
+    let gripper = catalogue::builtin("default").expect("built-in");
+    let model = shipped_model();
+    let request = PlanRequest {
+        max_isf_runs: 4,
+        ..PlanRequest::default()
+    };
+    let mut checked = 0;
+    let _ = grasp_planner::plan_with_explorer(
+        &surface,
+        &gripper,
+        &request,
+        |scene| {
+            let mut explorer = LearnedExplorer::new(scene, &model);
+            let mut starts = Vec::new();
+            explorer.propose(scene, &[], 4, &mut starts);
+            assert!(!starts.is_empty(), "the model proposes starts on the pin");
+            let points = scene.surface.cloud().points();
+            for start in &starts {
+                assert_eq!(start.source, grasp_learned::explorer::SOURCE);
+                let peak = explorer.peaks()[start.arm];
+                let width = peak.width_m.clamp(gripper.d_min_m(), gripper.d_max_m());
+                assert!((start.start.width_m - width).abs() < 1e-12);
+                let pose = &start.start.scene_from_tool;
+                let jaw = pose.rotation * gripper.jaw_axis();
+                assert!(
+                    jaw.cross(&peak.jaw).norm() < 1e-9,
+                    "the model's jaw direction"
+                );
+                let tcp = pose.translation.vector;
+                let top = points[peak.point].cast::<f64>();
+                assert!(
+                    (tcp.xy() - top.coords.xy()).norm() < 1e-9,
+                    "straight below the peak"
+                );
+                // Down the pin's side, above the floor: within 6 mm of its axis' height.
+                assert!((tcp.z - 0.010).abs() < 0.006, "TCP at {} m", tcp.z);
+                checked += 1;
+            }
+            explorer
+        },
+        &Cancel::new(),
+        &mut |_| true,
+    );
+    assert!(checked > 0);
+}
+
 /// The same request gets the same grasps from the learned explorer in pools of one and two
-/// threads: the network's strips and the starts read in parallel change how the work is
-/// spread, not what it gives.
+/// threads: the network's strips run in parallel change how the work is spread, not what it
+/// gives.
 #[test]
 fn same_request_same_learned_grasps_in_pools_of_one_and_two_threads() {
     let mut cloud: PointCloud = synthetic::plane(0.12, 0.0, 0.003);
