@@ -18,10 +18,11 @@ pub const SOURCE: &str = grasp_planner::plan::LEARNED_EXPLORER;
 /// Proposes ISF starts at the model's best pixels, in order of predicted quality, each with
 /// the jaw direction and opening the model predicts there and the TCP below the pixel's
 /// highest point ([`start_below`]: the model was trained on the starts' TCP pixels, so the
-/// part is not read from the cloud again); falls back to the [`Bandit`] when the peaks run out, fall below
-/// [`LearnedExplorer::MIN_QUALITY`], or [`LearnedExplorer::MISSES_BEFORE_FALLBACK`] learned
-/// starts in a row bring no new grasp. A scene the model cannot read (too large an image, a
-/// runtime error) is planned by the bandit alone; [`LearnedExplorer::model_error`] says why.
+/// part is not read from the cloud again); falls back to the [`Bandit`] when the peaks run
+/// out, fall below [`LearnedExplorer::MIN_QUALITY`], or
+/// [`LearnedExplorer::MISSES_BEFORE_FALLBACK`] learned starts in a row bring no new grasp. A
+/// scene the model cannot read (too large an image, a runtime error) is planned by the bandit
+/// alone; [`LearnedExplorer::model_error`] says why.
 pub struct LearnedExplorer {
     peaks: Vec<Peak>,
     next: usize,
