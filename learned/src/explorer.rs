@@ -3,7 +3,7 @@
 use grasp_planner::cancel::Cancel;
 use grasp_planner::math::Real;
 use grasp_planner::plan::{
-    Feedback, Outcome, Proposal, SameGrasp, Scene, over_known_grasp, start_below,
+    Feedback, Outcome, Proposal, SameGrasp, Scene, over_known_grasp, start_below, start_near,
 };
 use grasp_planner::{
     Bandit, Explorer, Grasp, Gripper, ObjectSurface, PlanError, PlanRequest, PlanResult,
@@ -11,15 +11,19 @@ use grasp_planner::{
 };
 
 use crate::model::{Maps, Model, ModelError};
+use rayon::prelude::*;
 
 /// The [`Proposal::source`] of the learned explorer's starts.
 pub const SOURCE: &str = grasp_planner::plan::LEARNED_EXPLORER;
 
-/// Proposes ISF starts at the model's best pixels, in order of predicted quality, each with
-/// the jaw direction and opening the model predicts there and the TCP below the pixel's
-/// highest point ([`start_below`]: the model was trained on the starts' TCP pixels, so the
-/// part is not read from the cloud again); falls back to the [`Bandit`] when the peaks run
-/// out, fall below [`LearnedExplorer::MIN_QUALITY`], or
+/// Proposes ISF starts at the model's best pixels, in order of predicted quality. At a peak of
+/// at least [`LearnedExplorer::TRUSTED_QUALITY`] the start is the model's: the jaw direction
+/// and opening it predicts there, the TCP below the pixel's highest point ([`start_below`]:
+/// the model was trained on the starts' TCP pixels, so the part is not read again). At a
+/// weaker peak the start reads the part around the pixel's highest point ([`start_near`],
+/// the bandit's policy) with the predicted jaw direction, so that a model unsure of the place
+/// is not trusted with the TCP's position and the opening either. It falls back to the
+/// [`Bandit`] when the peaks run out, fall below [`LearnedExplorer::MIN_QUALITY`], or
 /// [`LearnedExplorer::MISSES_BEFORE_FALLBACK`] learned starts in a row bring no new grasp. A
 /// scene the model cannot read (too large an image, a runtime error) is planned by the bandit
 /// alone; [`LearnedExplorer::model_error`] says why.
@@ -28,6 +32,8 @@ pub struct LearnedExplorer {
     next: usize,
     misses_in_row: usize,
     fallback: Option<Bandit>,
+    /// Scratch space of [`start_near`], one per start read at once.
+    seen: Vec<Vec<bool>>,
     error: Option<ModelError>,
     inference_s: f64,
 }
@@ -48,6 +54,12 @@ pub struct Peak {
 impl LearnedExplorer {
     /// Peaks below this predicted quality are not proposed.
     pub const MIN_QUALITY: f32 = 0.05;
+    /// From this predicted quality up, a peak's start is the model's own jaw and TCP
+    /// ([`start_below`]); below it the part is read from the cloud ([`start_near`]). Seven in
+    /// ten starts at such a pixel gave a grasp that lifted, as far as the model knows. The
+    /// default gripper's shipped model puts its top peaks on heavy pin bins at 0.83–0.99; a
+    /// model of the `flat` jaw trained on the default dataset, at 0.22–0.54.
+    pub const TRUSTED_QUALITY: f32 = 0.7;
     /// At most this many peaks are proposed.
     pub const MAX_PEAKS: usize = 64;
     /// Learned starts in a row without a new grasp before the bandit takes over.
@@ -70,6 +82,7 @@ impl LearnedExplorer {
             next: 0,
             misses_in_row: 0,
             fallback: None,
+            seen: Vec::new(),
             error,
             inference_s: t.elapsed().as_secs_f64(),
         }
@@ -110,17 +123,42 @@ impl Explorer for LearnedExplorer {
         let approach = scene.request.approach.direction;
         let points = scene.surface.cloud().points();
         while out.len() - start_len < count && !self.learned_done() && !scene.out_of_time() {
-            let k = self.next;
-            self.next += 1;
-            let peak = self.peaks[k];
-            let top = points[peak.point].cast::<Real>();
-            if !over_known_grasp(&top, accepted) {
-                out.push(Proposal {
-                    start: start_below(scene.gripper, top, approach, peak.jaw, peak.width_m),
-                    arm: k,
-                    source: SOURCE,
-                });
+            // The next peaks not over a known grasp, as many as starts are still wanted: the
+            // starts that read the part are read in parallel, then all are taken in peak
+            // order, which proposes exactly what making them one by one would.
+            let want = count - (out.len() - start_len);
+            let mut candidates = Vec::with_capacity(want);
+            while candidates.len() < want && self.next < self.peaks.len() {
+                let k = self.next;
+                self.next += 1;
+                if !over_known_grasp(&points[self.peaks[k].point].cast::<Real>(), accepted) {
+                    candidates.push(k);
+                }
             }
+            if self.seen.len() < candidates.len() {
+                self.seen.resize_with(candidates.len(), Vec::new);
+            }
+            let peaks = &self.peaks;
+            let starts: Vec<_> = candidates
+                .par_iter()
+                .zip(self.seen.par_iter_mut())
+                .map(|(&k, seen)| {
+                    let peak = peaks[k];
+                    if peak.quality >= Self::TRUSTED_QUALITY {
+                        let top = points[peak.point].cast::<Real>();
+                        let g = scene.gripper;
+                        Some(start_below(g, top, approach, peak.jaw, peak.width_m))
+                    } else {
+                        start_near(scene, peak.point, approach, seen, |_| peak.jaw)
+                    }
+                    .map(|start| (k, start))
+                })
+                .collect();
+            out.extend(starts.into_iter().flatten().map(|(k, start)| Proposal {
+                start,
+                arm: k,
+                source: SOURCE,
+            }));
         }
         let left = count - (out.len() - start_len);
         if left > 0 && self.learned_done() {

@@ -1,14 +1,17 @@
 //! The learned explorer's bounds, with the shipped default model: a deadline already past
 //! when the scene is ready leaves rendering and inference undone (the bandit gets whatever
 //! time there is), and a region too large for the network's input is planned by the bandit
-//! alone, the plan saying why (an `Ok` plan, not an error). Its starts open the jaw as the
-//! model predicts and put the TCP down a part's side. Rounding the map's size changes no
+//! alone, the plan saying why (an `Ok` plan, not an error). At the peaks the model is sure of,
+//! its starts are the model's own jaw, opening and TCP; at the others they read the part.
+//! Rounding the map's size changes no
 //! output over the region.
 
 use std::time::Instant;
 
+use grasp_learned::net::Fcn;
 use grasp_learned::{LearnedExplorer, Model, ModelError, plan_learned};
 use grasp_planner::math::Pose;
+use grasp_planner::plan::{start_below, start_near};
 use grasp_planner::{
     Cancel, Explorer, ObjectSurface, PlanRequest, PointCloud, catalogue, synthetic,
 };
@@ -108,54 +111,90 @@ fn a_region_too_large_for_the_network_is_left_to_the_bandit() {
     }
 }
 
-#[test]
-fn learned_starts_open_the_jaw_as_predicted_with_the_tcp_down_the_parts_side() {
-    // The pin lies along x on the floor (z = 0), its top at z = 20 mm.
-    let surface = pin_on_floor(0.1);
-    let gripper = catalogue::builtin("default").expect("built-in");
-    let model = shipped_model();
+/// The shipped model with every start-quality logit lowered by `by`: the same places and jaws,
+/// less sure of them.
+fn less_sure(by: f32) -> Model {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
+    let bytes = std::fs::read(&path).expect("the shipped model");
+    let mut net = Fcn::from_onnx(&bytes).expect("an explorer network");
+    let last = net.layers.last_mut().expect("layers");
+    // Output channel 0 is the quality's logit.
+    last.bias[0] -= by;
+    Model::from_bytes(&net.to_onnx(shipped_model().info())).expect("loads")
+}
+
+/// A light sim bin of 20 mm pins (held-out seed 1), the kind of scene the shipped model was
+/// trained on, and a request with its bin declared.
+fn light_pin_bin() -> (ObjectSurface, PlanRequest) {
+    let mut config = grasp_sim::SceneConfig::new(grasp_sim::Preset::Light, 1);
+    config.templates = vec!["pin_d20".to_owned()];
+    let sim = grasp_sim::generate_scene(&config).expect("scene");
     let request = PlanRequest {
+        bin: Some(sim.scene.bin.spec()),
         max_isf_runs: 4,
         ..PlanRequest::default()
     };
-    let mut checked = 0;
+    (ObjectSurface::new(sim.cloud).expect("surface"), request)
+}
+
+/// The first learned starts on `surface` by `model`, each checked to be the start its peak's
+/// quality calls for, with the model's jaw direction; how many peaks were trusted and how
+/// many read.
+fn check_learned_starts(
+    surface: &ObjectSurface,
+    request: &PlanRequest,
+    model: &Model,
+) -> (usize, usize) {
+    let gripper = catalogue::builtin("default").expect("built-in");
+    let (mut trusted, mut read) = (0, 0);
     let _ = grasp_planner::plan_with_explorer(
-        &surface,
+        surface,
         &gripper,
-        &request,
+        request,
         |scene| {
-            let mut explorer = LearnedExplorer::new(scene, &model);
+            let mut explorer = LearnedExplorer::new(scene, model);
             let mut starts = Vec::new();
             explorer.propose(scene, &[], 4, &mut starts);
-            assert!(!starts.is_empty(), "the model proposes starts on the pin");
+            assert!(!starts.is_empty(), "the model proposes starts on the pins");
             let points = scene.surface.cloud().points();
+            let approach = scene.request.approach.direction;
             for start in &starts {
                 assert_eq!(start.source, grasp_learned::explorer::SOURCE);
                 let peak = explorer.peaks()[start.arm];
-                let width = peak.width_m.clamp(gripper.d_min_m(), gripper.d_max_m());
-                assert!((start.start.width_m - width).abs() < 1e-12);
-                let pose = &start.start.scene_from_tool;
-                let jaw = pose.rotation * gripper.jaw_axis();
+                let expected = if peak.quality >= LearnedExplorer::TRUSTED_QUALITY {
+                    trusted += 1;
+                    // The model's jaw and opening, the TCP straight below the peak.
+                    let top = points[peak.point].cast::<f64>();
+                    start_below(&gripper, top, approach, peak.jaw, peak.width_m)
+                } else {
+                    read += 1;
+                    start_near(scene, peak.point, approach, &mut Vec::new(), |_| peak.jaw)
+                        .expect("the part is read")
+                };
+                assert_eq!(start.start, expected, "quality {}", peak.quality);
+                let jaw = start.start.scene_from_tool.rotation * gripper.jaw_axis();
                 assert!(
                     jaw.cross(&peak.jaw).norm() < 1e-9,
                     "the model's jaw direction"
                 );
-                let tcp = pose.translation.vector;
-                let top = points[peak.point].cast::<f64>();
-                assert!(
-                    (tcp.xy() - top.coords.xy()).norm() < 1e-9,
-                    "straight below the peak"
-                );
-                // Down the pin's side, above the floor: within 6 mm of its axis' height.
-                assert!((tcp.z - 0.010).abs() < 0.006, "TCP at {} m", tcp.z);
-                checked += 1;
             }
             explorer
         },
         &Cancel::new(),
         &mut |_| true,
     );
-    assert!(checked > 0);
+    (trusted, read)
+}
+
+#[test]
+fn sure_peaks_start_with_the_models_jaw_and_unsure_ones_read_the_part() {
+    let (surface, request) = light_pin_bin();
+    // The shipped model is sure of the pins: its own jaw, opening and TCP.
+    let (trusted, read) = check_learned_starts(&surface, &request, &shipped_model());
+    assert!(trusted > 0 && read == 0, "{trusted} trusted, {read} read");
+    // Made unsure of the same places (logits 5 lower: 0.99 becomes 0.40), it reads the parts.
+    let (trusted, read) = check_learned_starts(&surface, &request, &less_sure(5.0));
+    assert!(trusted == 0 && read > 0, "{trusted} trusted, {read} read");
 }
 
 /// The same request gets the same grasps from the learned explorer in pools of one and two

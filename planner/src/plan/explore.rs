@@ -432,17 +432,16 @@ fn choose_arm(arms: &[Arm], virtual_pulls: &[usize]) -> usize {
 }
 
 /// The start policy at cloud point `anchor` for a tool moving along `approach` (unit), shared
-/// by the explorers that choose only where to start (the bandit, the training survey; the
-/// learned explorer, whose model also says how, uses [`start_below`]): it reads the part
-/// around the anchor (its smooth segment, `local.rs`) and puts the jaw along the first of
-/// `jaw` (given the part's main and second axes, or `None` when too few points are around to
-/// read a part), the part's second axis and its main axis that the stroke spans; the TCP at
-/// the middle of the part's extent that way, at the height of its flanks; the jaw
-/// [`Bandit::START_MARGIN_M`] wider than that extent on each side.
-/// With no part to read, the start is the paper's: the TCP half the reference width below the
-/// anchor, the jaw fully open, along `jaw(None)`. `None`: the part is wider than the stroke
-/// every way tried, or the anchor is on a face seen edge-on. `seen` is scratch space, all
-/// false between calls.
+/// by the explorers that choose only where to start (the bandit, the training survey, and the
+/// learned explorer where its model is unsure; where it is sure, [`start_below`]): it reads
+/// the part around the anchor (its smooth segment, `local.rs`) and puts the jaw along the
+/// first of `jaw` (given the part's main and second axes, or `None` when too few points are
+/// around to read a part), the part's second axis and its main axis that the stroke spans; the
+/// TCP at the middle of the part's extent that way, at the height of its flanks; the jaw
+/// [`Bandit::START_MARGIN_M`] wider than that extent on each side. With no part to read, the
+/// start is the paper's: the TCP half the reference width below the anchor, the jaw fully
+/// open, along `jaw(None)`. `None`: the part is wider than the stroke every way tried, or the
+/// anchor is on a face seen edge-on. `seen` is scratch space, all false between calls.
 pub fn start_near(
     scene: &Scene<'_>,
     anchor: usize,
