@@ -45,7 +45,8 @@ pub struct Peak {
     pub point: usize,
     /// The jaw direction, scene frame.
     pub jaw: grasp_planner::math::Vector3,
-    /// The jaw opening, metres (within the stroke).
+    /// The jaw opening the model predicts, metres (from zero to the widest the stroke opens;
+    /// [`start_below`] clamps it to the stroke).
     pub width_m: Real,
     /// The predicted quality.
     pub quality: f32,
