@@ -44,10 +44,12 @@ pub fn render_scene(
         scene.surface.cloud(),
         &scene.region,
         &scene.request.approach.direction,
-        pixel_m,
-        BORDER_PX,
-        SIZE_STEP_PX,
-        MAX_PIXELS,
+        &grasp_planner::render::Framing {
+            pixel_m,
+            border_px: BORDER_PX,
+            size_step_px: SIZE_STEP_PX,
+            max_pixels: MAX_PIXELS,
+        },
     )
 }
 

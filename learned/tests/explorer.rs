@@ -251,10 +251,12 @@ fn rounding_the_map_size_changes_no_output_over_the_region() {
             surface.cloud(),
             &all,
             &down,
-            model.info().pixel_m,
-            BORDER_PX,
-            step,
-            MAX_PIXELS,
+            &grasp_planner::render::Framing {
+                pixel_m: model.info().pixel_m,
+                border_px: BORDER_PX,
+                size_step_px: step,
+                max_pixels: MAX_PIXELS,
+            },
         )
         .expect("renders")
     };

@@ -230,23 +230,40 @@ impl HeightMap {
     }
 }
 
+/// How [`render_height_map`] frames its image: named fields, so that the pixel counts and the
+/// limit cannot be swapped at a call.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Framing {
+    /// The pixel edge, metres.
+    pub pixel_m: f64,
+    /// Empty pixels around the points' extent, each side.
+    pub border_px: u32,
+    /// The width and height are rounded up to a multiple of this, with empty pixels on the
+    /// far side (0 or 1: no rounding).
+    pub size_step_px: u32,
+    /// The most pixels the caller accepts (never more than [`HeightMap::MAX_PIXELS`]).
+    pub max_pixels: u64,
+}
+
 /// Renders the cloud points `indices` into a [`HeightMap`] looking along `approach` (unit),
-/// `pixel_m` per pixel, framed on the points' extent across the approach plus `border_px`
-/// empty pixels each side, its width and height then rounded up to a multiple of
-/// `size_step_px` with empty pixels on the far side (0 or 1: no rounding). The image axes
+/// framed as `framing` says: its pixel edge, the points' extent across the approach plus its
+/// border each side, the width and height then rounded up to its size step. The image axes
 /// are fixed by the approach alone (the scene's `x` projected, or `y` when the approach is
-/// along `x`), so one scene gives one image. An image over `max_pixels` (and always one over
-/// [`HeightMap::MAX_PIXELS`]) is refused before anything is allocated.
+/// along `x`), so one scene gives one image. An image over the framing's `max_pixels` (and
+/// always one over [`HeightMap::MAX_PIXELS`]) is refused before anything is allocated.
 pub fn render_height_map(
     cloud: &crate::PointCloud,
     indices: &[usize],
     approach: &crate::math::Vector3,
-    pixel_m: f64,
-    border_px: u32,
-    size_step_px: u32,
-    max_pixels: u64,
+    framing: &Framing,
 ) -> Result<HeightMap, HeightMapError> {
     use crate::math::Vector3;
+    let Framing {
+        pixel_m,
+        border_px,
+        size_step_px,
+        max_pixels,
+    } = *framing;
     if indices.is_empty() {
         return Err(HeightMapError::Empty);
     }
@@ -399,25 +416,31 @@ mod tests {
         assert_eq!(depth_range_m(&img), Some((0.5, 1.0)));
     }
 
-    #[test]
-    fn a_height_map_keeps_the_highest_point_and_round_trips_pixels_and_angles() {
+    /// 1 mm pixels, a 2-pixel border, no rounding, the largest limit.
+    const FINE: Framing = Framing {
+        pixel_m: 0.001,
+        border_px: 2,
+        size_step_px: 1,
+        max_pixels: HeightMap::MAX_PIXELS,
+    };
+
+    /// Two points in one pixel, 20 × 10 mm from a third, and the view straight down.
+    fn three_points() -> (crate::PointCloud, Vector3) {
         let pts = vec![
             Point3::new(0.0f32, 0.0, 0.01),
             Point3::new(0.0005, 0.0005, 0.03),
             Point3::new(0.02, 0.01, 0.0),
         ];
-        let cloud = crate::PointCloud::new(pts).unwrap();
-        let down = Vector3::new(0.0, 0.0, -1.0);
-        let map = render_height_map(
-            &cloud,
-            &[0, 1, 2],
-            &down,
-            0.001,
-            2,
-            1,
-            HeightMap::MAX_PIXELS,
+        (
+            crate::PointCloud::new(pts).unwrap(),
+            Vector3::new(0.0, 0.0, -1.0),
         )
-        .unwrap();
+    }
+
+    #[test]
+    fn a_height_map_keeps_the_highest_point_and_round_trips_pixels_and_angles() {
+        let (cloud, down) = three_points();
+        let map = render_height_map(&cloud, &[0, 1, 2], &down, &FINE).unwrap();
         // 20 × 10 mm at 1 mm a pixel, one more for the far edge, two each side (the f32
         // coordinates may fall a hair short of the edge).
         assert!((24..=25).contains(&map.width_px) && (14..=15).contains(&map.height_px));
@@ -429,46 +452,65 @@ mod tests {
         let dir = Vector3::new(0.6, 0.8, 0.0);
         assert!((map.direction_at(map.angle_of(&dir)) - dir).norm() < 1e-12);
         // Rounded up to 16 pixels: the same points in the same pixels, the added pixels empty
-        // on the far side, and the rounded size is what the limit checks.
-        let rounded = render_height_map(
-            &cloud,
-            &[0, 1, 2],
-            &down,
-            0.001,
-            2,
-            16,
-            HeightMap::MAX_PIXELS,
-        )
-        .unwrap();
+        // on the far side.
+        let step = Framing {
+            size_step_px: 16,
+            ..FINE
+        };
+        let rounded = render_height_map(&cloud, &[0, 1, 2], &down, &step).unwrap();
         assert_eq!((rounded.width_px, rounded.height_px), (32, 16));
         assert_eq!(rounded.origin, map.origin);
         assert_eq!(rounded.pixel_of(&P::new(0.0, 0.0, 0.0)), Some((u, v)));
         assert_eq!(rounded.height_m.iter().filter(|h| h.is_finite()).count(), 2);
+    }
+
+    #[test]
+    fn a_height_map_over_its_limit_or_of_no_points_is_refused() {
+        let (cloud, down) = three_points();
+        let all = [0, 1, 2];
+        // The rounded size is what the limit checks.
+        let rounded = Framing {
+            size_step_px: 16,
+            max_pixels: 32 * 16 - 1,
+            ..FINE
+        };
         assert_eq!(
-            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, 16, 32 * 16 - 1).err(),
+            render_height_map(&cloud, &all, &down, &rounded).err(),
             Some(HeightMapError::TooLarge {
                 pixels: 32 * 16,
                 max: 32 * 16 - 1
             })
         );
+        // Never over the map's own limit, whatever the caller's.
+        let tiny = Framing {
+            pixel_m: 1e-9,
+            border_px: 0,
+            max_pixels: u64::MAX,
+            ..FINE
+        };
         assert!(matches!(
-            render_height_map(&cloud, &[0, 2], &down, 1e-9, 0, 1, u64::MAX),
+            render_height_map(&cloud, &[0, 2], &down, &tiny),
             Err(HeightMapError::TooLarge {
                 max: HeightMap::MAX_PIXELS,
                 ..
             })
         ));
         // The caller's own limit, below the image's size.
+        let map = render_height_map(&cloud, &all, &down, &FINE).unwrap();
         let pixels = u64::from(map.width_px * map.height_px);
+        let below = Framing {
+            max_pixels: pixels - 1,
+            ..FINE
+        };
         assert_eq!(
-            render_height_map(&cloud, &[0, 1, 2], &down, 0.001, 2, 1, pixels - 1).err(),
+            render_height_map(&cloud, &all, &down, &below).err(),
             Some(HeightMapError::TooLarge {
                 pixels,
                 max: pixels - 1
             })
         );
         assert_eq!(
-            render_height_map(&cloud, &[], &down, 0.001, 0, 1, HeightMap::MAX_PIXELS),
+            render_height_map(&cloud, &[], &down, &FINE),
             Err(HeightMapError::Empty)
         );
     }
