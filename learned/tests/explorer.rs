@@ -3,11 +3,11 @@
 //! time there is), and a region too large for the network's input is planned by the bandit
 //! alone, the plan saying why (an `Ok` plan, not an error). At the peaks the model is sure of,
 //! its starts are the model's own jaw, opening and TCP; at the others they read the part.
-//! Rounding the map's size changes no
-//! output over the region.
+//! Rounding the map's size changes no output over the region.
 
 use std::time::Instant;
 
+use grasp_learned::model::ModelInfo;
 use grasp_learned::net::Fcn;
 use grasp_learned::{LearnedExplorer, Model, ModelError, plan_learned};
 use grasp_planner::math::Pose;
@@ -16,9 +16,12 @@ use grasp_planner::{
     Cancel, Explorer, ObjectSurface, PlanRequest, PointCloud, catalogue, synthetic,
 };
 
+fn shipped_path() -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx")
+}
+
 fn shipped_model() -> Model {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
-    Model::load(&path).expect("the shipped model loads")
+    Model::load(&shipped_path()).expect("the shipped model loads")
 }
 
 /// A 20 mm pin lying on a square floor of half-size `half_m`.
@@ -114,13 +117,13 @@ fn a_region_too_large_for_the_network_is_left_to_the_bandit() {
 /// The shipped model with every start-quality logit lowered by `by`: the same places and jaws,
 /// less sure of them.
 fn less_sure(by: f32) -> Model {
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
-    let bytes = std::fs::read(&path).expect("the shipped model");
+    let bytes = std::fs::read(shipped_path()).expect("the shipped model");
+    let info = ModelInfo::from_onnx(&bytes).expect("its metadata");
     let mut net = Fcn::from_onnx(&bytes).expect("an explorer network");
     let last = net.layers.last_mut().expect("layers");
     // Output channel 0 is the quality's logit.
     last.bias[0] -= by;
-    Model::from_bytes(&net.to_onnx(shipped_model().info())).expect("loads")
+    Model::from_bytes(&net.to_onnx(&info)).expect("loads")
 }
 
 /// A light sim bin of 20 mm pins (held-out seed 1), the kind of scene the shipped model was
@@ -147,7 +150,7 @@ fn check_learned_starts(
 ) -> (usize, usize) {
     let gripper = catalogue::builtin("default").expect("built-in");
     let (mut trusted, mut read) = (0, 0);
-    let _ = grasp_planner::plan_with_explorer(
+    grasp_planner::plan_with_explorer(
         surface,
         &gripper,
         request,
@@ -182,7 +185,8 @@ fn check_learned_starts(
         },
         &Cancel::new(),
         &mut |_| true,
-    );
+    )
+    .expect("plans");
     (trusted, read)
 }
 
