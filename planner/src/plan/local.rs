@@ -13,7 +13,6 @@
 use crate::math::{Point3, Real, Vector3, to_real_vec};
 
 use super::explore::Scene;
-use super::neighbours::Radius;
 
 /// The smooth segment around an anchor, seen along an approach direction.
 #[derive(Debug, Clone)]
@@ -94,7 +93,7 @@ impl LocalPart {
         let expand_beyond = Self::EXPAND_BEYOND_LINK * Self::LINK_M;
         let mut full = false;
         while !full && let Some(i) = frontier.pop_front() {
-            scene.neighbours.for_each(i, Radius::Link, |j| {
+            scene.neighbours.for_each(i, |j| {
                 full = full || members.len() >= Self::MAX_POINTS;
                 if full
                     || seen[j]

@@ -29,6 +29,7 @@ mod one_part;
 mod request;
 mod score;
 mod select;
+mod step_grid;
 
 use std::time::Instant;
 

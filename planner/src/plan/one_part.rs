@@ -16,7 +16,8 @@ use crate::isf::IsfResult;
 use crate::math::Real;
 
 use super::explore::Scene;
-use super::neighbours::Radius;
+use super::score::ScoreWeights;
+use super::step_grid::StepGrid;
 
 /// How far from the TCP the path between the contacts may go, beyond half the contact width,
 /// metres: over the top of a part, not round its neighbours.
@@ -36,12 +37,12 @@ const MIN_CONVEX_ALIGNMENT: f32 = 0.5;
 const MAX_CONCAVE_TURN_DEG: f32 = 15.0;
 
 /// Whether every finger's contacts are connected to the first finger's over the cloud by
-/// steps of [`Radius::Step`] (the score's segment step), each either convex (the normal turns
-/// away from the surface along the step, as over an edge: [`MIN_CONVEX_ALIGNMENT`]) or
-/// nearly flat (the normal turns by at most [`MAX_CONCAVE_TURN_DEG`]), within
-/// [`REACH_BEYOND_CONTACTS_M`] beyond half the contact width of the TCP. A cloud without
-/// normals, or a fit with a finger without contacts, is not judged here (true): the quality
-/// gates judge those.
+/// steps of [`ScoreWeights::SEGMENT_STEP_M`] (the score's segment step), each either convex
+/// (the normal turns away from the surface along the step, as over an edge:
+/// [`MIN_CONVEX_ALIGNMENT`]) or nearly flat (the normal turns by at most
+/// [`MAX_CONCAVE_TURN_DEG`]), within [`REACH_BEYOND_CONTACTS_M`] beyond half the contact width
+/// of the TCP. A cloud without normals, or a fit with a finger without contacts, is not judged
+/// here (true): the quality gates judge those.
 ///
 /// The search goes nearest-first toward the contacts not yet reached, so that over one part
 /// it walks across rather than flooding it; what it can reach does not depend on the order
@@ -61,6 +62,13 @@ pub(super) fn fingers_on_one_part(scene: &Scene<'_>, fit: &IsfResult) -> bool {
     let reach2 = reach * reach;
     let tcp = nalgebra::Point3::from(fit.scene_from_tool.translation.vector.cast::<f32>());
     let min_cos = MAX_CONCAVE_TURN_DEG.to_radians().cos();
+    let grid = StepGrid::around(
+        points,
+        scene.surface.index(),
+        &tcp,
+        reach,
+        ScoreWeights::SEGMENT_STEP_M,
+    );
     // Where the search heads: the other fingers' contacts, all of them (two fingers: the one).
     let target = {
         let all = others.iter().flatten();
@@ -90,7 +98,7 @@ pub(super) fn fingers_on_one_part(scene: &Scene<'_>, fit: &IsfResult) -> bool {
         if left == 0 {
             return true;
         }
-        scene.neighbours.for_each(i, Radius::Step, |j| {
+        grid.for_each_near(&points[i], |j| {
             if seen[j] || (points[j] - tcp).norm_squared() > reach2 {
                 return;
             }

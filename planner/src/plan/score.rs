@@ -6,7 +6,7 @@ use crate::isf::IsfResult;
 use crate::math::{Point3, Real, Vector3};
 
 use super::explore::Scene;
-use super::neighbours::Radius;
+use super::step_grid::StepGrid;
 
 /// The parts of a grasp's score, each in `[0, 1]`, higher is better.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -130,7 +130,8 @@ struct Segment {
 
 /// The local part: cloud points connected to the points between the fingers over a smooth
 /// surface (see the `SEGMENT_*` constants of [`ScoreWeights`]); the scene's surface holds no
-/// point of the declared bin.
+/// point of the declared bin. Its centroid is summed in index order, so that it does not
+/// depend on the order the segment grew in.
 fn local_segment(scene: &Scene<'_>, fit: &IsfResult) -> Segment {
     /// Seed points lie within half the contact width plus this of the TCP, metres.
     const SEED_MARGIN_M: f32 = 0.001;
@@ -140,32 +141,38 @@ fn local_segment(scene: &Scene<'_>, fit: &IsfResult) -> Segment {
     let normals = surface.cloud().normals();
     let smooth = |i: usize, j: usize| normals.is_none_or(|n| n[i].dot(&n[j]) >= min_cos);
     let index = surface.index();
-    let tcp = fit.scene_from_tool.translation.vector.cast::<f32>();
-    let mut members = vec![false; points.len()];
-    let mut queue: Vec<usize> = index.within(
-        &nalgebra::Point3::from(tcp),
-        0.5 * fit.contact_width_m as f32 + SEED_MARGIN_M,
+    let tcp = nalgebra::Point3::from(fit.scene_from_tool.translation.vector.cast::<f32>());
+    let seed_radius = 0.5 * fit.contact_width_m as f32 + SEED_MARGIN_M;
+    let grid = StepGrid::around(
+        points,
+        index,
+        &tcp,
+        ScoreWeights::SEGMENT_RADIUS_M.max(seed_radius),
+        ScoreWeights::SEGMENT_STEP_M,
     );
+    let mut members = vec![false; points.len()];
+    let mut queue: Vec<usize> = index.within(&tcp, seed_radius);
     for &i in &queue {
         members[i] = true;
     }
-    let (mut sum, mut count) = (Vector3::zeros(), 0usize);
+    let mut joined = queue.clone();
     while let Some(i) = queue.pop() {
-        sum += points[i].coords.cast::<f64>();
-        count += 1;
-        scene.neighbours.for_each(i, Radius::Step, |j| {
+        grid.for_each_near(&points[i], |j| {
             if !members[j]
-                && (points[j].coords - tcp).norm() <= ScoreWeights::SEGMENT_RADIUS_M
+                && (points[j] - tcp).norm() <= ScoreWeights::SEGMENT_RADIUS_M
                 && smooth(i, j)
             {
                 members[j] = true;
                 queue.push(j);
+                joined.push(j);
             }
         });
     }
+    joined.sort_unstable();
+    let sum: Vector3 = joined.iter().map(|&i| points[i].coords.cast::<f64>()).sum();
     Segment {
         members,
-        centroid: (count > 0).then(|| Point3::from(sum / count as Real)),
+        centroid: (!joined.is_empty()).then(|| Point3::from(sum / joined.len() as Real)),
     }
 }
 
