@@ -355,7 +355,17 @@ impl Solid {
     /// Whether `p` (scene frame) lies inside the solid placed at `pose`.
     #[cfg(test)]
     fn contains(&self, pose: &Isometry3<f32>, p: &P3<f32>) -> bool {
-        self.signed_distance(pose, p) <= 0.0
+        self.within(pose, p, 0.0)
+    }
+
+    /// Whether [`Solid::signed_distance`] of `p` is at most `margin_m`: whether no plane
+    /// has `p` farther out than that, stopping at the first that has (most points asked
+    /// about lie well outside).
+    fn within(&self, pose: &Isometry3<f32>, p: &P3<f32>, margin_m: f32) -> bool {
+        let local = pose.inverse_transform_point(p);
+        self.planes
+            .iter()
+            .all(|(n, d)| n.dot(&local.coords) - d <= margin_m)
     }
 
     /// The largest plane distance of `p`: negative inside; outside, a lower bound on the
@@ -426,7 +436,7 @@ fn points_inside(
     obstacles
         .index
         .for_each_within(&centre, radius as f32 + margin, |i| {
-            if hull.signed_distance(pose, &obstacles.cloud[i]) <= margin {
+            if hull.within(pose, &obstacles.cloud[i], margin) {
                 inside += 1;
             }
         });
@@ -450,6 +460,44 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The early-out test says what the signed distance says, inside, on and past the margin.
+    #[test]
+    fn within_a_margin_is_the_signed_distance_at_most_the_margin() {
+        let g = catalogue::builtin("default").unwrap();
+        let geometry = GripperGeometry::new(&g);
+        let pose = Isometry3::new(
+            nalgebra::Vector3::new(0.01, -0.02, 0.3),
+            nalgebra::Vector3::new(0.2, -0.1, 0.4),
+        );
+        let (mut inside, mut outside) = (0, 0);
+        for (corners, _, _) in &geometry.bodies {
+            let solid = hull(corners).unwrap();
+            let c = corners.iter().map(|p| p.coords).sum::<Vector3>() / corners.len() as Real;
+            // Points in a 6 cm cube about the body's centroid.
+            for i in 0..2000u32 {
+                let t = i as f32 * 0.618_034;
+                let offset =
+                    nalgebra::Vector3::new(t.fract(), (t * 0.37).fract(), (t * 0.73).fract())
+                        .add_scalar(-0.5)
+                        * 0.06;
+                let p = pose * (P3::from(c.cast::<f32>()) + offset);
+                for margin in [0.0, 0.002, 0.01] {
+                    let want = solid.signed_distance(&pose, &p) <= margin;
+                    assert_eq!(solid.within(&pose, &p, margin), want, "{p:?}, {margin} m");
+                    if want {
+                        inside += 1;
+                    } else {
+                        outside += 1;
+                    }
+                }
+            }
+        }
+        assert!(
+            inside > 100 && outside > 100,
+            "{inside} within, {outside} not"
+        );
     }
 
     #[test]

@@ -19,12 +19,12 @@ use crate::kdtree::PointIndex;
 
 /// A ball of scene points in cells; see the module documentation.
 pub(super) struct StepGrid {
-    /// The low corner of the grid's box.
+    /// The low corner of the grid's box: the box bounding the ball's points.
     origin: Point3<f32>,
-    /// A cell's edge, metres: at least the step.
-    cell_m: f32,
-    /// Cells along each axis.
-    cells: usize,
+    /// Cells per metre: a cell's edge is at least the step.
+    per_m: f32,
+    /// Cells along x, y and z.
+    cells: [usize; 3],
     /// Per cell (x fastest, then y, then z), where its points start in `items`, and one entry
     /// past the last cell.
     starts: Vec<u32>,
@@ -37,9 +37,9 @@ pub(super) struct StepGrid {
 }
 
 impl StepGrid {
-    /// At most this many cells along an axis, plus one (a box of 274,625 cells at most, 1 MiB
-    /// of starts): a ball wider than this many steps gets cells coarser than the step, which
-    /// only makes each answer scan more points.
+    /// At most this many cells across the ball, plus one (a box of 274,625 cells at most,
+    /// 1 MiB of starts): a ball wider than this many steps gets cells coarser than the step,
+    /// which only makes each answer scan more points.
     pub const MAX_CELLS_PER_AXIS: usize = 64;
     /// A cell is this much wider than the step, so that a neighbour within the step lies in
     /// one of the 27 cells around a point whatever the rounding of their cell coordinates.
@@ -57,35 +57,55 @@ impl StepGrid {
     ) -> Self {
         let half = radius_m + step_m;
         let cell_m = (step_m * Self::CELL_SLACK).max(2.0 * half / Self::MAX_CELLS_PER_AXIS as f32);
-        // Coordinates within the box run from 0 to `2 half / cell_m` cells, the end included.
-        let cells = (2.0 * half / cell_m).floor() as usize + 1;
-        let origin = centre - Vector3::repeat(half);
+        let per_m = cell_m.recip();
         let mut inside = Vec::new();
         index.for_each_within(centre, half, |j| inside.push(j));
+        // The box bounds the points found (on a bin's parts, a slab rather than the ball's
+        // cube); coordinates within it run from 0 to its extent in cells, the end included.
+        let (low, high) = inside.iter().fold(
+            (
+                Vector3::repeat(f32::INFINITY),
+                Vector3::repeat(f32::NEG_INFINITY),
+            ),
+            |(low, high), &j| (low.inf(&points[j].coords), high.sup(&points[j].coords)),
+        );
+        let origin = if inside.is_empty() {
+            *centre
+        } else {
+            Point3::from(low)
+        };
+        let cells = if inside.is_empty() {
+            [1; 3]
+        } else {
+            [0, 1, 2].map(|a| ((high[a] - low[a]) * per_m).floor() as usize + 1)
+        };
         let mut grid = Self {
             origin,
-            cell_m,
+            per_m,
             cells,
-            starts: vec![0; cells * cells * cells + 1],
+            starts: vec![0; cells.iter().product::<usize>() + 1],
             items: vec![0; inside.len()],
             coordinates: vec![[0.0; 3]; inside.len()],
             step2: step_m * step_m,
         };
         // A counting sort by cell: counts, their running sums (each cell's end), then each
         // point put just before its cell's end, last first, which leaves each cell's start.
-        let cell_of = |grid: &Self, j: usize| {
-            let [x, y, z] = grid.cell(&points[j]).map(|c| c.clamp(0, cells as i64 - 1));
-            ((z as usize * cells) + y as usize) * cells + x as usize
-        };
-        for &j in &inside {
-            let c = cell_of(&grid, j);
-            grid.starts[c] += 1;
+        let cell_of: Vec<u32> = inside
+            .iter()
+            .map(|&j| {
+                let c = grid.cell(&points[j]);
+                let [x, y, z] = [0, 1, 2].map(|a| c[a].clamp(0, cells[a] as i64 - 1) as usize);
+                u32::try_from((z * cells[1] + y) * cells[0] + x).expect("at most 65³ cells")
+            })
+            .collect();
+        for &c in &cell_of {
+            grid.starts[c as usize] += 1;
         }
         for c in 1..grid.starts.len() {
             grid.starts[c] += grid.starts[c - 1];
         }
-        for &j in inside.iter().rev() {
-            let c = cell_of(&grid, j);
+        for (&j, &c) in inside.iter().zip(&cell_of).rev() {
+            let c = c as usize;
             grid.starts[c] -= 1;
             let at = grid.starts[c] as usize;
             grid.items[at] = u32::try_from(j).expect("a KD-tree item is a u32");
@@ -94,9 +114,9 @@ impl StepGrid {
         grid
     }
 
-    /// `p`'s cell coordinates (outside `0..cells` when `p` is outside the box).
+    /// `p`'s cell coordinates (outside the box's cells when `p` is outside the box).
     fn cell(&self, p: &Point3<f32>) -> [i64; 3] {
-        let d = (p - self.origin) / self.cell_m;
+        let d = (p - self.origin) * self.per_m;
         [d.x, d.y, d.z].map(|c| c.floor() as i64)
     }
 
@@ -104,19 +124,21 @@ impl StepGrid {
     /// and summed over x, y and z, the bound included: the KD-tree's own rule), `p`'s own
     /// point among them if it is one.
     pub fn for_each_near(&self, p: &Point3<f32>, mut f: impl FnMut(usize)) {
-        let last = self.cells as i64 - 1;
-        let span = |c: i64| (c - 1).max(0)..=(c + 1).min(last);
-        let [cx, cy, cz] = self.cell(p);
-        let (xs, xe) = ((cx - 1).max(0), (cx + 1).min(last));
-        if xs > xe {
+        let c = self.cell(p);
+        // Per axis, the cells within one of `p`'s, inside the box.
+        let [xs, ys, zs] =
+            [0, 1, 2].map(|a| (c[a] - 1).max(0)..=(c[a] + 1).min(self.cells[a] as i64 - 1));
+        if xs.is_empty() {
             return;
         }
-        for z in span(cz) {
-            for y in span(cy) {
-                let row = ((z as usize * self.cells) + y as usize) * self.cells;
+        let [nx, ny, _] = self.cells;
+        let (x0, x1) = (*xs.start() as usize, *xs.end() as usize);
+        for z in zs {
+            for y in ys.clone() {
+                let row = (z as usize * ny + y as usize) * nx;
                 let (from, to) = (
-                    self.starts[row + xs as usize] as usize,
-                    self.starts[row + xe as usize + 1] as usize,
+                    self.starts[row + x0] as usize,
+                    self.starts[row + x1 + 1] as usize,
                 );
                 for (&j, q) in self.items[from..to].iter().zip(&self.coordinates[from..to]) {
                     let (dx, dy, dz) = (q[0] - p.x, q[1] - p.y, q[2] - p.z);
@@ -188,7 +210,11 @@ pub(super) mod tests {
         for (radius, step) in [(0.02, 0.003), (0.3, 0.003), (0.02, 0.0011)] {
             let grid = StepGrid::around(&points, &index, &centre, radius, step);
             if radius > 0.1 {
-                assert!(grid.cell_m > step * 1.5, "coarse cells: {} m", grid.cell_m);
+                assert!(
+                    grid.per_m * step < 0.7,
+                    "coarse cells: {} per m",
+                    grid.per_m
+                );
             }
             // Points inside the ball, near its rim, outside it and far away.
             let probes = (0..points.len()).step_by(97).map(|i| points[i]).chain([
