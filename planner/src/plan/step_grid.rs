@@ -69,15 +69,11 @@ impl StepGrid {
             ),
             |(low, high), &j| (low.inf(&points[j].coords), high.sup(&points[j].coords)),
         );
-        let origin = if inside.is_empty() {
-            *centre
+        let (origin, cells) = if inside.is_empty() {
+            (*centre, [1; 3])
         } else {
-            Point3::from(low)
-        };
-        let cells = if inside.is_empty() {
-            [1; 3]
-        } else {
-            [0, 1, 2].map(|a| ((high[a] - low[a]) * per_m).floor() as usize + 1)
+            let cells = [0, 1, 2].map(|a| ((high[a] - low[a]) * per_m).floor() as usize + 1);
+            (Point3::from(low), cells)
         };
         let mut grid = Self {
             origin,
