@@ -24,9 +24,9 @@ pub const FORMAT: &str = "grasp-explorer-1";
 /// The largest model file read, bytes (checked before reading).
 pub const MAX_MODEL_BYTES: u64 = 16 << 20;
 /// Row strips one image's inference is split into, run in parallel, one ort session each.
-/// A fixed number, not the machine's thread count: each strip is extended by half the
-/// network's receptive field on its inner sides, so its kept rows are exactly what the whole
-/// image gives, and the answer does not depend on how many threads run the strips.
+/// A fixed number, not the machine's thread count: each strip reads the input rows its
+/// outputs' receptive fields cover, so its rows are exactly what the whole image gives, and
+/// the answer does not depend on how many threads run the strips.
 pub const INFERENCE_STRIPS: usize = 2;
 
 const KEY_FORMAT: &str = "grasp.format";
@@ -147,7 +147,10 @@ impl<R> From<ort::Error<R>> for ModelError {
     }
 }
 
-/// Per-pixel start maps of one height map, row-major like it.
+/// Per-pixel start maps of one height map, row-major like it. A model whose receptive field is
+/// known computes only the pixels whose field lies inside the image (those at least half the
+/// field from its edges: the region [`crate::input::render_scene`] frames within its border);
+/// nearer the edge every map is zero.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Maps {
     /// Width, pixels.
@@ -190,10 +193,10 @@ pub struct Model {
 
 /// How a model's graph runs.
 enum Graph {
-    /// A chain of convolutions ([`Fcn::from_onnx`]), whose receptive field is known: an image
-    /// runs in row strips, and each strip size gets sessions over the graph re-exported with
-    /// that size fixed ([`Fcn::to_onnx_sized`]), which tract plans about three times faster
-    /// to run than the symbolic graph.
+    /// A chain of convolutions ([`Fcn::from_onnx`]), whose receptive field is known: an image's
+    /// interior runs in row strips, and each strip size gets sessions over the graph
+    /// re-exported for that size without padding ([`Fcn::to_onnx_interior`]), which tract
+    /// plans about three times faster to run than the symbolic graph.
     Chain {
         net: Fcn,
         /// Half the receptive field, pixels.
@@ -251,18 +254,19 @@ fn session(bytes: &[u8]) -> Result<ort::session::Session, ModelError> {
         .commit_from_memory(bytes)?)
 }
 
-/// Runs `session` on `[1, CHANNELS, rows, w]`, giving `[OUTPUTS][rows][w]`.
+/// Runs `session` on `[1, CHANNELS, rows, cols]` (`input` sized), giving
+/// `[OUTPUTS][rows][cols]` (`output` sized).
 fn run_session(
     session: &mut ort::session::Session,
     input: Vec<f32>,
-    rows: usize,
-    w: usize,
+    (rows, cols): (usize, usize),
+    output: (usize, usize),
 ) -> Result<Vec<f32>, ModelError> {
-    let tensor = ort::value::Tensor::from_array(([1usize, CHANNELS, rows, w], input))?;
+    let tensor = ort::value::Tensor::from_array(([1usize, CHANNELS, rows, cols], input))?;
     let outputs = session.run(ort::inputs![tensor])?;
     let (shape, data) = outputs[0].try_extract_tensor::<f32>()?;
     let dims: Vec<i64> = shape.iter().copied().collect();
-    if dims != [1, OUTPUTS as i64, rows as i64, w as i64] {
+    if dims != [1, OUTPUTS as i64, output.0 as i64, output.1 as i64] {
         return Err(ModelError::BadOutput(dims));
     }
     Ok(data.to_vec())
@@ -310,16 +314,18 @@ impl Model {
             graph,
             bytes_len: bytes.len(),
         };
-        let side = 3;
-        let zeros = vec![0.0; CHANNELS * side * side];
         match &model.graph {
-            Graph::Chain { net, .. } => run_session(
-                &mut session(&net.to_onnx_sized(&model.info, side, side))?,
-                zeros,
-                side,
-                side,
-            )?,
-            Graph::Other(_) => model.run(0, zeros, side, side)?,
+            Graph::Chain { net, .. } => {
+                // The smallest image with an interior: one output pixel.
+                let side = net.receptive_field_px();
+                let zeros = vec![0.0; CHANNELS * side * side];
+                let bytes = net.to_onnx_interior(&model.info, side, side);
+                run_session(&mut session(&bytes)?, zeros, (side, side), (1, 1))?
+            }
+            Graph::Other(_) => {
+                let side = 3;
+                model.run(0, vec![0.0; CHANNELS * side * side], side, side)?
+            }
         };
         Ok(model)
     }
@@ -335,15 +341,15 @@ impl Model {
         &self.info
     }
 
-    /// The strips `map`'s rows are run in: kept rows `[start, end)`, each strip at least a
-    /// halo high (a smaller image runs whole).
-    fn strips(&self, height_px: usize) -> Vec<(usize, usize)> {
+    /// The strips an interior of `rows` rows is run in: its rows `[start, end)`, each strip at
+    /// least a halo high (a smaller interior runs whole).
+    fn strips(&self, rows: usize) -> Vec<(usize, usize)> {
         let count = INFERENCE_STRIPS;
         match self.halo_px() {
-            Some(halo) if count > 1 && height_px >= count * halo.max(1) => (0..count)
-                .map(|k| (k * height_px / count, (k + 1) * height_px / count))
+            Some(halo) if count > 1 && rows >= count * halo.max(1) => (0..count)
+                .map(|k| (k * rows / count, (k + 1) * rows / count))
                 .collect(),
-            _ => vec![(0, height_px)],
+            _ => vec![(0, rows)],
         }
     }
 
@@ -358,66 +364,76 @@ impl Model {
     /// The start maps of `map` (rendered at [`ModelInfo::pixel_m`]).
     pub fn predict(&self, map: &HeightMap) -> Result<Maps, ModelError> {
         let (w, h) = (map.width_px as usize, map.height_px as usize);
-        let data = self.outputs(input_channels(map, self.info.height_scale_m), h, w)?;
-        let n = w * h;
-        let quality = data[..n]
-            .iter()
-            .map(|&z| 1.0 / (1.0 + (-z).exp()))
-            .collect();
-        let angle_rad = (0..n)
-            .map(|i| 0.5 * data[2 * n + i].atan2(data[n + i]))
-            .collect();
-        let width_fraction = data[3 * n..4 * n]
-            .iter()
-            .map(|v| v.clamp(0.0, 1.0))
-            .collect();
-        Ok(Maps {
+        let input = input_channels(map, self.info.height_scale_m);
+        // The outputs over the pixels at least `margin` inside every edge.
+        let margin = self.halo_px().unwrap_or(0);
+        let (iw, ih) = (w.saturating_sub(2 * margin), h.saturating_sub(2 * margin));
+        let data = match self.halo_px() {
+            Some(_) => self.interior(input, h, w)?,
+            None => self.run(0, input, h, w)?,
+        };
+        let (n, ni) = (w * h, iw * ih);
+        let mut maps = Maps {
             width_px: map.width_px,
             height_px: map.height_px,
-            quality,
-            angle_rad,
-            width_fraction,
-        })
+            quality: vec![0.0; n],
+            angle_rad: vec![0.0; n],
+            width_fraction: vec![0.0; n],
+        };
+        for y in 0..ih {
+            for x in 0..iw {
+                let (i, j) = (y * iw + x, (y + margin) * w + x + margin);
+                maps.quality[j] = 1.0 / (1.0 + (-data[i]).exp());
+                maps.angle_rad[j] = 0.5 * data[2 * ni + i].atan2(data[ni + i]);
+                maps.width_fraction[j] = data[3 * ni + i].clamp(0.0, 1.0);
+            }
+        }
+        Ok(maps)
     }
 
-    /// The network's raw outputs on `input` (`[CHANNELS][h][w]`), `[OUTPUTS][h][w]`: its row
-    /// strips ([`INFERENCE_STRIPS`]) run in parallel, each with its halo, and their kept rows
-    /// put together.
-    fn outputs(&self, input: Vec<f32>, h: usize, w: usize) -> Result<Vec<f32>, ModelError> {
-        let strips = self.strips(h);
+    /// A chain's raw outputs over the interior of `input` (`[CHANNELS][h][w]`), the pixels at
+    /// least a halo inside every edge, `[OUTPUTS][h − 2 halo][w − 2 halo]` (empty when there
+    /// are none): its row strips ([`INFERENCE_STRIPS`]) run in parallel, each on the input
+    /// rows its outputs read, and put together.
+    fn interior(&self, input: Vec<f32>, h: usize, w: usize) -> Result<Vec<f32>, ModelError> {
+        let halo = self.halo_px().unwrap_or(0);
+        let (iw, ih) = (w.saturating_sub(2 * halo), h.saturating_sub(2 * halo));
+        if iw == 0 || ih == 0 {
+            return Ok(Vec::new());
+        }
+        let strips = self.strips(ih);
         if strips.len() == 1 {
             return self.run(0, input, h, w);
         }
-        let halo = self.halo_px().unwrap_or(0);
-        // Each strip's rows with their halo, `[from, to)`, and its outputs over them.
+        // Interior rows `[start, end)` read the input rows `[start, end + 2 halo)`.
         let ran: Vec<_> = strips
             .par_iter()
             .enumerate()
-            .map(|(k, &(start, end))| -> Result<_, ModelError> {
-                let (from, to) = (start.saturating_sub(halo), (end + halo).min(h));
-                let mut strip = Vec::with_capacity(CHANNELS * (to - from) * w);
+            .map(|(k, &(start, end))| {
+                let to = end + 2 * halo;
+                let mut strip = Vec::with_capacity(CHANNELS * (to - start) * w);
                 for c in 0..CHANNELS {
-                    strip.extend_from_slice(&input[(c * h + from) * w..(c * h + to) * w]);
+                    strip.extend_from_slice(&input[(c * h + start) * w..(c * h + to) * w]);
                 }
-                Ok((from, to, self.run(k, strip, to - from, w)?))
+                self.run(k, strip, to - start, w)
             })
             .collect();
-        let n = w * h;
-        let mut data = vec![0.0f32; OUTPUTS * n];
-        for (&(start, end), ran) in strips.iter().zip(ran) {
-            let (from, to, out) = ran?;
-            let rows = to - from;
+        let ni = iw * ih;
+        let mut data = vec![0.0f32; OUTPUTS * ni];
+        for (&(start, end), out) in strips.iter().zip(ran) {
+            let out = out?;
+            let kept = (end - start) * iw;
             for c in 0..OUTPUTS {
-                let first = (c * rows + start - from) * w;
-                data[c * n + start * w..c * n + end * w]
-                    .copy_from_slice(&out[first..first + (end - start) * w]);
+                data[c * ni + start * iw..c * ni + end * iw]
+                    .copy_from_slice(&out[c * kept..(c + 1) * kept]);
             }
         }
         Ok(data)
     }
 
-    /// Runs strip `k`'s session for a `rows × w` image on `[1, CHANNELS, rows, w]`, giving
-    /// `[OUTPUTS][rows][w]`; a chain's session for that size is made on first use.
+    /// Runs strip `k`'s session on `[1, CHANNELS, rows, w]`: for a chain, its interior
+    /// export for that size (made on first use), giving `[OUTPUTS][rows − 2 halo][w − 2
+    /// halo]`; any other graph, whole, giving `[OUTPUTS][rows][w]`.
     fn run(
         &self,
         k: usize,
@@ -426,15 +442,20 @@ impl Model {
         w: usize,
     ) -> Result<Vec<f32>, ModelError> {
         match &self.graph {
-            Graph::Other(session) => run_session(&mut lock(session), input, rows, w),
-            Graph::Chain { net, sizes, .. } => {
+            Graph::Other(session) => run_session(&mut lock(session), input, (rows, w), (rows, w)),
+            Graph::Chain {
+                net,
+                sizes,
+                halo_px,
+            } => {
                 let slots = lock(sizes).slots(rows, w);
                 let mut slot = lock(&slots[k]);
                 let session = match &mut *slot {
                     Some(session) => session,
-                    empty => empty.insert(session(&net.to_onnx_sized(&self.info, rows, w))?),
+                    empty => empty.insert(session(&net.to_onnx_interior(&self.info, rows, w))?),
                 };
-                run_session(session, input, rows, w)
+                let lost = 2 * halo_px;
+                run_session(session, input, (rows, w), (rows - lost, w - lost))
             }
         }
     }
@@ -446,15 +467,17 @@ mod tests {
 
     use super::*;
 
-    /// The strips, each with its halo, give exactly the whole image's outputs.
+    /// The strips, each on the rows its outputs read, give exactly the whole image's outputs
+    /// over its interior.
     #[test]
-    fn strips_with_their_halo_give_the_whole_image_outputs() {
+    fn strips_give_the_whole_image_outputs_over_its_interior() {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
         let model = Model::load(&path).unwrap();
         let halo = model.halo_px().unwrap();
         assert_eq!(halo, Fcn::RECEPTIVE_FIELD_PX / 2);
         let (h, w) = (97usize, 61usize);
-        assert_eq!(model.strips(h).len(), INFERENCE_STRIPS);
+        let (ih, iw) = (h - 2 * halo, w - 2 * halo);
+        assert_eq!(model.strips(ih).len(), INFERENCE_STRIPS);
         let mut state = 7u64;
         let input: Vec<f32> = (0..CHANNELS * h * w)
             .map(|_| {
@@ -466,20 +489,75 @@ mod tests {
             .collect();
         // The file's own graph, symbolic in its size, run whole.
         let bytes = read_model_file(&path).unwrap();
-        let whole = run_session(&mut session(&bytes).unwrap(), input.clone(), h, w).unwrap();
-        let split = model.outputs(input, h, w).unwrap();
-        assert_eq!(whole.len(), OUTPUTS * h * w);
-        let worst = whole
-            .iter()
-            .zip(&split)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
+        let whole = run_session(&mut session(&bytes).unwrap(), input.clone(), (h, w), (h, w));
+        let whole = whole.unwrap();
+        let split = model.interior(input, h, w).unwrap();
+        assert_eq!(split.len(), OUTPUTS * ih * iw);
+        let mut worst = 0.0f32;
+        for c in 0..OUTPUTS {
+            for y in 0..ih {
+                for x in 0..iw {
+                    let a = whole[(c * h + y + halo) * w + x + halo];
+                    let b = split[(c * ih + y) * iw + x];
+                    worst = worst.max((a - b).abs());
+                }
+            }
+        }
         assert!(
             worst <= 1e-5,
             "strips differ from the whole image by {worst}"
         );
-        // Too short an image for its strips runs whole.
+        // Too short an interior for its strips runs whole; an image without one runs nothing.
         assert_eq!(model.strips(halo), vec![(0, halo)]);
+        assert!(
+            model
+                .interior(vec![0.0; CHANNELS * 30 * 90], 30, 90)
+                .unwrap()
+                .is_empty()
+        );
+    }
+
+    /// Pixels nearer the edge than half the receptive field get zero maps; the interior's
+    /// are the network's.
+    #[test]
+    fn only_the_interior_is_predicted() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/default.onnx");
+        let model = Model::load(&path).unwrap();
+        let halo = model.halo_px().unwrap();
+        let (w, h) = (40usize, 36usize);
+        let mut map = HeightMap {
+            width_px: w as u32,
+            height_px: h as u32,
+            pixel_m: model.info().pixel_m,
+            approach: grasp_planner::math::Vector3::new(0.0, 0.0, -1.0),
+            axes: [
+                grasp_planner::math::Vector3::x(),
+                grasp_planner::math::Vector3::new(0.0, -1.0, 0.0),
+            ],
+            origin: grasp_planner::math::Point3::origin(),
+            height_m: vec![0.01; w * h],
+            point: vec![0; w * h],
+            normal: vec![[0.0, 0.0, 1.0]; w * h],
+        };
+        map.height_m[h / 2 * w + w / 2] = 0.03;
+        let maps = model.predict(&map).unwrap();
+        let inside =
+            |u: usize, v: usize| (halo..w - halo).contains(&u) && (halo..h - halo).contains(&v);
+        let mut computed = 0;
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                if inside(u, v) {
+                    // A sigmoid is never exactly zero.
+                    assert!(maps.quality[i] > 0.0, "({u}, {v})");
+                    computed += 1;
+                } else {
+                    let maps = [maps.quality[i], maps.angle_rad[i], maps.width_fraction[i]];
+                    assert!(maps.iter().all(|&m| m == 0.0), "({u}, {v}): {maps:?}");
+                }
+            }
+        }
+        assert_eq!(computed, (w - 2 * halo) * (h - 2 * halo));
     }
 
     /// Sizes past [`MAX_PLANNED_SIZES`] push out the least recently used, and a size planned
@@ -493,19 +571,19 @@ mod tests {
                 .map(|i| ((i * 37) % 101) as f32 / 50.0 - 1.0)
                 .collect()
         };
-        let first = model.outputs(image(40, 33), 40, 33).unwrap();
+        let first = model.interior(image(70, 33), 70, 33).unwrap();
         let Graph::Chain { sizes, .. } = &model.graph else {
             panic!("the shipped model is a chain");
         };
         let planned = || lock(sizes).entries.iter().map(|e| e.0).collect::<Vec<_>>();
-        // Two strips of 20 rows, each with its 15-row halo.
-        assert_eq!(planned(), [(35, 33)]);
-        // Images too short for strips run whole, each a new size.
+        // An interior of 40 rows in two strips of 20, each reading 50 input rows.
+        assert_eq!(planned(), [(50, 33)]);
+        // Interiors too short for strips run whole, each a new size.
         for w in 0..MAX_PLANNED_SIZES {
-            model.outputs(image(20, 10 + w), 20, 10 + w).unwrap();
+            model.interior(image(40, 33 + w), 40, 33 + w).unwrap();
         }
         assert_eq!(planned().len(), MAX_PLANNED_SIZES);
-        assert!(!planned().contains(&(35, 33)), "{:?}", planned());
-        assert_eq!(model.outputs(image(40, 33), 40, 33).unwrap(), first);
+        assert!(!planned().contains(&(50, 33)), "{:?}", planned());
+        assert_eq!(model.interior(image(70, 33), 70, 33).unwrap(), first);
     }
 }

@@ -111,14 +111,20 @@ impl Fcn {
         self.onnx_with(info, None)
     }
 
-    /// The same graph with its image fixed at `rows × cols`, which tract plans for that size
-    /// (about three times faster to run than the symbolic graph).
+    /// The same network on an image fixed at `rows × cols`, which tract plans for that size
+    /// (about three times faster to run than the symbolic graph), with unpadded convolutions:
+    /// its output is the image's interior, `rows` and `cols` less the receptive field's width
+    /// less one, where every pixel's receptive field lies inside the image. There each output
+    /// is exactly [`Fcn::to_onnx`]'s, with no work spent on the pixels nearer the edge.
+    /// `rows` and `cols` must be at least the receptive field.
     #[must_use]
-    pub fn to_onnx_sized(&self, info: &ModelInfo, rows: usize, cols: usize) -> Vec<u8> {
+    pub fn to_onnx_interior(&self, info: &ModelInfo, rows: usize, cols: usize) -> Vec<u8> {
         self.onnx_with(info, Some((rows, cols)))
     }
 
-    fn onnx_with(&self, info: &ModelInfo, size: Option<(usize, usize)>) -> Vec<u8> {
+    /// The ONNX graph: symbolic in size with padded ("same") convolutions, or with `interior`
+    /// the image fixed at `(rows, cols)` and no padding.
+    fn onnx_with(&self, info: &ModelInfo, interior: Option<(usize, usize)>) -> Vec<u8> {
         let mut nodes = Vec::new();
         let mut initializers = Vec::new();
         let mut input = crate::model::INPUT_NAME.to_owned();
@@ -141,11 +147,8 @@ impl Fcn {
             } else {
                 format!("conv{k}")
             };
-            let (k_, d, p) = (
-                layer.kernel as i64,
-                layer.dilation as i64,
-                layer.pad() as i64,
-            );
+            let pad = if interior.is_some() { 0 } else { layer.pad() };
+            let (k_, d, p) = (layer.kernel as i64, layer.dilation as i64, pad as i64);
             nodes.push(onnx::NodeProto {
                 input: vec![input.clone(), w, b],
                 output: vec![conv_out.clone()],
@@ -181,22 +184,6 @@ impl Fcn {
                 input = out;
             }
         }
-        let image = |name: &str, channels: usize| onnx::ValueInfoProto {
-            name: name.into(),
-            r#type: Some(onnx::TypeProto {
-                tensor_type: Some(onnx::TensorTypeProto {
-                    elem_type: onnx::FLOAT,
-                    shape: Some(onnx::TensorShapeProto {
-                        dim: vec![
-                            fixed(1),
-                            fixed(channels as i64),
-                            size.map_or_else(|| symbol("height"), |(r, _)| fixed(r as i64)),
-                            size.map_or_else(|| symbol("width"), |(_, c)| fixed(c as i64)),
-                        ],
-                    }),
-                }),
-            }),
-        };
         let model = onnx::ModelProto {
             ir_version: 8,
             opset_import: vec![onnx::OperatorSetIdProto {
@@ -212,8 +199,15 @@ impl Fcn {
                 node: nodes,
                 name: "explorer".into(),
                 initializer: initializers,
-                input: vec![image(crate::model::INPUT_NAME, CHANNELS)],
-                output: vec![image(crate::model::OUTPUT_NAME, OUTPUTS)],
+                input: vec![image_value(crate::model::INPUT_NAME, CHANNELS, interior)],
+                output: vec![image_value(
+                    crate::model::OUTPUT_NAME,
+                    OUTPUTS,
+                    interior.map(|(r, c)| {
+                        let lost = self.receptive_field_px() - 1;
+                        (r - lost, c - lost)
+                    }),
+                )],
             }),
             metadata_props: info.to_metadata(),
         };
@@ -384,6 +378,27 @@ impl ConvLayer {
     }
 }
 
+/// An image tensor's declaration, `[1, channels, H, W]`: its size fixed at `(H, W)`, or
+/// symbolic.
+fn image_value(name: &str, channels: usize, size: Option<(usize, usize)>) -> onnx::ValueInfoProto {
+    onnx::ValueInfoProto {
+        name: name.into(),
+        r#type: Some(onnx::TypeProto {
+            tensor_type: Some(onnx::TensorTypeProto {
+                elem_type: onnx::FLOAT,
+                shape: Some(onnx::TensorShapeProto {
+                    dim: vec![
+                        fixed(1),
+                        fixed(channels as i64),
+                        size.map_or_else(|| symbol("height"), |(r, _)| fixed(r as i64)),
+                        size.map_or_else(|| symbol("width"), |(_, c)| fixed(c as i64)),
+                    ],
+                }),
+            }),
+        }),
+    }
+}
+
 fn tensor(name: &str, dims: &[usize], data: &[f32]) -> onnx::TensorProto {
     onnx::TensorProto {
         dims: dims.iter().map(|&d| d as i64).collect(),
@@ -489,13 +504,24 @@ mod tests {
     }
 
     #[test]
-    fn a_sized_export_fixes_the_image_and_reads_back_the_same_network() {
+    fn an_interior_export_fixes_the_image_and_drops_the_padding() {
         let net = Fcn::from_onnx(include_bytes!("../../models/default.onnx")).unwrap();
-        let sized = net.to_onnx_sized(&info(), 83, 175);
-        assert_eq!(Fcn::from_onnx(&sized).unwrap(), net);
-        let model = onnx::ModelProto::decode(&sized[..]).unwrap();
+        let exported = net.to_onnx_interior(&info(), 83, 175);
+        let model = onnx::ModelProto::decode(&exported[..]).unwrap();
         let graph = model.graph.unwrap();
-        for value in [&graph.input[0], &graph.output[0]] {
+        let convs: Vec<_> = graph.node.iter().filter(|n| n.op_type == "Conv").collect();
+        assert_eq!(convs.len(), net.layers.len());
+        for node in convs {
+            let pads = node.attribute.iter().find(|a| a.name == "pads").unwrap();
+            assert_eq!(pads.ints, [0, 0, 0, 0], "{}", node.name);
+        }
+        // The file's graph is refused as a chain: it no longer keeps the image size.
+        assert!(Fcn::from_onnx(&exported).is_err());
+        let lost = Fcn::RECEPTIVE_FIELD_PX - 1;
+        for (value, size) in [
+            (&graph.input[0], (83, 175)),
+            (&graph.output[0], (83 - lost, 175 - lost)),
+        ] {
             let dims: Vec<_> = value
                 .r#type
                 .as_ref()
@@ -510,7 +536,7 @@ mod tests {
                 .iter()
                 .map(|d| d.dim_value)
                 .collect();
-            assert_eq!(dims[2..], [Some(83), Some(175)]);
+            assert_eq!(dims[2..], [Some(size.0 as i64), Some(size.1 as i64)]);
         }
     }
 }
