@@ -280,6 +280,10 @@ struct Pair {
 struct Work {
     pairs: Vec<Pair>,
     per_finger: Vec<usize>,
+    /// The duplicate filter's table ([`keep_closest_per_object`]).
+    slots: Vec<u32>,
+    /// The pairs the duplicate filter keeps.
+    kept: Vec<bool>,
 }
 
 /// Runs ISF from `start`. Never panics on valid types and never returns NaN: degenerate
@@ -313,8 +317,8 @@ pub fn isf(
     }
     let fingers = gripper.fingers().len();
     let mut work = Work {
-        pairs: Vec::new(),
         per_finger: vec![0; fingers],
+        ..Work::default()
     };
 
     // Init (Alg. 1 line 2): place ∂F at (R_c, t_c, d0), the width clipped into the limits.
@@ -499,8 +503,8 @@ pub fn evaluate_grasp(
         return Err(IsfError::NonFiniteStart);
     }
     let mut work = Work {
-        pairs: Vec::new(),
         per_finger: vec![0; gripper.fingers().len()],
+        ..Work::default()
     };
     let levels = vec![0; params.levels];
     Ok(evaluate(
@@ -616,6 +620,56 @@ fn correspond(
     }
 }
 
+/// Of the pairs that share an object point, keeps the closest (on equal distances the lowest
+/// surface index), the order kept. `pairs` come from [`correspond`] in the order of the
+/// sample, ascending surface index (every pyramid level is sorted), so the pair kept is the
+/// first of its object point's in (distance, surface index) order. An open-addressing table
+/// of object points keeps this linear in the pairs, with no memory sized by the cloud.
+fn keep_closest_per_object(pairs: &mut Vec<Pair>, slots: &mut Vec<u32>, kept: &mut Vec<bool>) {
+    const EMPTY: u32 = u32::MAX;
+    let bits = (2 * pairs.len())
+        .max(16)
+        .next_power_of_two()
+        .trailing_zeros();
+    slots.clear();
+    slots.resize(1 << bits, EMPTY);
+    kept.clear();
+    kept.resize(pairs.len(), true);
+    let mask = (1usize << bits) - 1;
+    let mut any = false;
+    for k in 0..pairs.len() {
+        let object = pairs[k].object;
+        // Fibonacci hashing: the product's top bits.
+        let mut h = (u64::from(object).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> (64 - bits)) as usize;
+        loop {
+            let slot = slots[h];
+            if slot == EMPTY {
+                slots[h] = k as u32;
+                break;
+            }
+            let best = slot as usize;
+            if pairs[best].object == object {
+                any = true;
+                if pairs[k].dist2.total_cmp(&pairs[best].dist2).is_lt() {
+                    kept[best] = false;
+                    slots[h] = k as u32;
+                } else {
+                    kept[k] = false;
+                }
+                break;
+            }
+            h = (h + 1) & mask;
+        }
+    }
+    if any {
+        let mut k = 0;
+        pairs.retain(|_| {
+            k += 1;
+            kept[k - 1]
+        });
+    }
+}
+
 /// The correspondence filters, in order. `Err` ends the run.
 fn filter(
     gripper: &Gripper,
@@ -625,15 +679,9 @@ fn filter(
     level: usize,
     work: &mut Work,
 ) -> Result<(), StopReason> {
-    let pairs = &mut work.pairs;
     // Duplicates: several finger points on one object point keep only the closest pair.
-    pairs.sort_unstable_by(|a, b| {
-        a.object
-            .cmp(&b.object)
-            .then(a.dist2.total_cmp(&b.dist2))
-            .then(a.surface.cmp(&b.surface))
-    });
-    pairs.dedup_by(|later, first| later.object == first.object);
+    keep_closest_per_object(&mut work.pairs, &mut work.slots, &mut work.kept);
+    let pairs = &mut work.pairs;
     // Normal outliers: the finger normal and the object normal must face each other. (Per
     // point rather than the finger's mean normal: a curved fingertip's normals fan out.)
     let cos_normal = params.min_normal_angle_rad.cos();
@@ -644,8 +692,8 @@ fn filter(
     // Distance outliers: a gate that shrinks with the pyramid level.
     let gate2 = (gate * gate) as f32;
     pairs.retain(|pr| pr.dist2 <= gate2);
-    // Keep the surface order so that the solve is deterministic whatever the sort did.
-    pairs.sort_unstable_by_key(|pr| pr.surface);
+    // The solve sums in this order, so it must not depend on anything but the sample.
+    debug_assert!(pairs.is_sorted_by_key(|pr| pr.surface));
     // Too few pairs: the run fails. At the finest level every finger needs its minimum; on
     // coarser levels a finger that has not reached the surface yet may be carried along by
     // the others (a start with one finger inside the part recovers this way).
@@ -1039,6 +1087,49 @@ fn is_antipodal(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The duplicate filter keeps what sorting by (object, distance, surface) and keeping the
+    /// first of each object gives, in surface order: on many collisions, equal distances, and
+    /// lists of every length up to a few table sizes.
+    #[test]
+    fn the_closest_pair_of_each_object_point_is_kept_in_surface_order() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let (mut slots, mut kept) = (Vec::new(), Vec::new());
+        let mut removed = 0;
+        for len in 0..300u32 {
+            let objects = rng.random_range(1..=len.max(1) * 2);
+            let mut pairs: Vec<Pair> = (0..len)
+                .map(|i| Pair {
+                    surface: 3 * i + rng.random_range(0..3),
+                    object: rng.random_range(0..objects) * 7919,
+                    // A few distinct values, so that equal distances are common.
+                    dist2: f32::from(rng.random_range(0u8..6)) * 1e-6,
+                    q: Point3::origin(),
+                    nq: Vector3::z(),
+                })
+                .collect();
+            let mut expected = pairs.clone();
+            expected.sort_unstable_by(|a, b| {
+                a.object
+                    .cmp(&b.object)
+                    .then(a.dist2.total_cmp(&b.dist2))
+                    .then(a.surface.cmp(&b.surface))
+            });
+            expected.dedup_by(|later, first| later.object == first.object);
+            expected.sort_unstable_by_key(|p| p.surface);
+            keep_closest_per_object(&mut pairs, &mut slots, &mut kept);
+            let key = |p: &Pair| (p.surface, p.object, p.dist2.to_bits());
+            let got: Vec<_> = pairs.iter().map(key).collect();
+            assert_eq!(
+                got,
+                expected.iter().map(key).collect::<Vec<_>>(),
+                "{len} pairs"
+            );
+            removed += len as usize - pairs.len();
+        }
+        assert!(removed > 10_000, "only {removed} duplicates met");
+    }
 
     #[test]
     fn a_surface_is_indexed_on_first_use_and_once() {
