@@ -209,18 +209,27 @@ fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
         .collect())
 }
 
+// `suppress` orders pixels by the bits of positive qualities.
+const _: () = assert!(LearnedExplorer::MIN_QUALITY > 0.0);
+
 /// Greedy non-maximum suppression: pixels at least [`LearnedExplorer::MIN_QUALITY`], best
 /// first, each suppressing the square of `radius` pixels around it.
 fn suppress(maps: &Maps, radius: i64) -> Vec<usize> {
     let (w, h) = (i64::from(maps.width_px), i64::from(maps.height_px));
-    let mut order: Vec<usize> = (0..maps.quality.len())
+    // Best first, ties broken by pixel index (one input, one order), as one integer key: a
+    // positive quality's bits order as the quality does, so their complement orders best
+    // first, and the index below them makes every key distinct.
+    let mut order: Vec<u64> = (0..maps.quality.len())
         .filter(|&i| maps.quality[i] >= LearnedExplorer::MIN_QUALITY)
+        .map(|i| (u64::from(!maps.quality[i].to_bits()) << 32) | i as u64)
         .collect();
-    // Ties broken by pixel index: one input, one order.
-    order.sort_by(|&a, &b| maps.quality[b].total_cmp(&maps.quality[a]).then(a.cmp(&b)));
+    order.sort_unstable();
     let mut taken = vec![false; maps.quality.len()];
     let mut out = Vec::new();
-    for i in order {
+    for i in order
+        .into_iter()
+        .map(|key| (key & u64::from(u32::MAX)) as usize)
+    {
         if taken[i] {
             continue;
         }
