@@ -202,8 +202,8 @@ fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
         .take(LearnedExplorer::MAX_PEAKS)
         .map(|cell| Peak {
             point: map.point[cell] as usize,
-            jaw: map.direction_at(f64::from(maps.angle_rad[cell])),
-            width_m: f64::from(maps.width_fraction[cell]) * d_max,
+            jaw: map.direction_at(f64::from(maps.angle_rad(cell))),
+            width_m: f64::from(maps.width_fraction(cell)) * d_max,
             quality: maps.quality[cell],
         })
         .collect())
@@ -297,8 +297,7 @@ mod tests {
         let maps = Maps {
             width_px: 10,
             height_px: 10,
-            angle_rad: vec![0.0; 100],
-            width_fraction: vec![0.0; 100],
+            jaw: vec![[0.0; 3]; 100],
             quality,
         };
         assert_eq!(suppress(&maps, 2), vec![22, 77]);

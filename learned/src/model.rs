@@ -159,11 +159,26 @@ pub struct Maps {
     pub height_px: u32,
     /// Probability that an ISF run started at the pixel gives a new grasp that lifts.
     pub quality: Vec<f32>,
-    /// The jaw direction to start with, radians in the image plane from `+u` toward `+v`
-    /// (defined modulo π).
-    pub angle_rad: Vec<f32>,
-    /// The jaw width to start with, fraction of the stroke.
-    pub width_fraction: Vec<f32>,
+    /// The network's jaw outputs at each pixel, as it gives them: cos 2φ, sin 2φ and the width
+    /// over the stroke. The explorer reads them at a few peaks, so they are turned into an
+    /// angle and a width only there ([`Maps::angle_rad`], [`Maps::width_fraction`]).
+    pub(crate) jaw: Vec<[f32; 3]>,
+}
+
+impl Maps {
+    /// The jaw direction to start with at `pixel` (row-major), radians in the image plane from
+    /// `+u` toward `+v` (defined modulo π).
+    #[must_use]
+    pub fn angle_rad(&self, pixel: usize) -> f32 {
+        let [cos, sin, _] = self.jaw[pixel];
+        0.5 * sin.atan2(cos)
+    }
+
+    /// The jaw width to start with at `pixel` (row-major), fraction of the stroke.
+    #[must_use]
+    pub fn width_fraction(&self, pixel: usize) -> f32 {
+        self.jaw[pixel][2].clamp(0.0, 1.0)
+    }
 }
 
 /// The bytes of a model file, its size checked against [`MAX_MODEL_BYTES`] before it is read.
@@ -377,15 +392,13 @@ impl Model {
             width_px: map.width_px,
             height_px: map.height_px,
             quality: vec![0.0; n],
-            angle_rad: vec![0.0; n],
-            width_fraction: vec![0.0; n],
+            jaw: vec![[0.0; 3]; n],
         };
         for y in 0..ih {
             for x in 0..iw {
                 let (i, j) = (y * iw + x, (y + margin) * w + x + margin);
                 maps.quality[j] = 1.0 / (1.0 + (-data[i]).exp());
-                maps.angle_rad[j] = 0.5 * data[2 * ni + i].atan2(data[ni + i]);
-                maps.width_fraction[j] = data[3 * ni + i].clamp(0.0, 1.0);
+                maps.jaw[j] = [data[ni + i], data[2 * ni + i], data[3 * ni + i]];
             }
         }
         Ok(maps)
@@ -552,7 +565,7 @@ mod tests {
                     assert!(maps.quality[i] > 0.0, "({u}, {v})");
                     computed += 1;
                 } else {
-                    let maps = [maps.quality[i], maps.angle_rad[i], maps.width_fraction[i]];
+                    let maps = [maps.quality[i], maps.angle_rad(i), maps.width_fraction(i)];
                     assert!(maps.iter().all(|&m| m == 0.0), "({u}, {v}): {maps:?}");
                 }
             }

@@ -296,8 +296,8 @@ fn rounding_the_map_size_changes_no_output_over_the_region() {
             // Angles as jaw directions (modulo half a turn), so a wrap at ±90° is no difference.
             for (name, difference) in [
                 ("quality", a.quality[i] - b.quality[j]),
-                ("angle", (a.angle_rad[i] - b.angle_rad[j]).sin()),
-                ("width", a.width_fraction[i] - b.width_fraction[j]),
+                ("angle", (a.angle_rad(i) - b.angle_rad(j)).sin()),
+                ("width", a.width_fraction(i) - b.width_fraction(j)),
             ] {
                 assert!(
                     difference.abs() < 1e-4,

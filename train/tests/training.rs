@@ -144,7 +144,7 @@ fn the_exported_graph_computes_what_the_trainer_computes() {
             maps.quality[i]
         );
         let angle = 0.5 * out[2].atan2(out[1]);
-        assert!((angle - maps.angle_rad[i]).abs() < 1e-3);
-        assert!((out[3].clamp(0.0, 1.0) - maps.width_fraction[i]).abs() < 1e-4);
+        assert!((angle - maps.angle_rad(i)).abs() < 1e-3);
+        assert!((out[3].clamp(0.0, 1.0) - maps.width_fraction(i)).abs() < 1e-4);
     }
 }
