@@ -209,8 +209,9 @@ fn peaks(scene: &Scene<'_>, model: &Model) -> Result<Vec<Peak>, ModelError> {
         .collect())
 }
 
-// `suppress` orders pixels by the bits of positive qualities.
+// `suppress` orders pixels by the bits of positive qualities, their index in the low 32 bits.
 const _: () = assert!(LearnedExplorer::MIN_QUALITY > 0.0);
+const _: () = assert!(grasp_planner::render::HeightMap::MAX_PIXELS <= 1 << 32);
 
 /// Greedy non-maximum suppression: pixels at least [`LearnedExplorer::MIN_QUALITY`], best
 /// first, each suppressing the square of `radius` pixels around it.

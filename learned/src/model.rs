@@ -381,12 +381,11 @@ impl Model {
         let (w, h) = (map.width_px as usize, map.height_px as usize);
         let input = input_channels(map, self.info.height_scale_m);
         // The outputs over the pixels at least `margin` inside every edge.
-        let margin = self.halo_px().unwrap_or(0);
-        let (iw, ih) = (w.saturating_sub(2 * margin), h.saturating_sub(2 * margin));
-        let data = match self.halo_px() {
-            Some(_) => self.interior(input, h, w)?,
-            None => self.run(0, input, h, w)?,
+        let (data, margin) = match self.halo_px() {
+            Some(halo) => (self.interior(input, h, w)?, halo),
+            None => (self.run(0, input, h, w)?, 0),
         };
+        let (iw, ih) = (w.saturating_sub(2 * margin), h.saturating_sub(2 * margin));
         let (n, ni) = (w * h, iw * ih);
         let mut maps = Maps {
             width_px: map.width_px,

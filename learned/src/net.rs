@@ -4,8 +4,8 @@
 //! Every layer pads to keep the image size ("same"), so the network maps an image of any size
 //! to per-pixel maps of the same size; a pixel's output depends on the
 //! [`Fcn::receptive_field_px`]-wide square around it. Training (`grasp-train`) computes
-//! exactly this function on patches of that size; inference runs the exported graph through
-//! ort.
+//! exactly this function on patches of that size; inference runs it through ort, exported
+//! unpadded over the image's interior ([`Fcn::to_onnx_interior`]), where it is the same.
 
 use prost::Message;
 
